@@ -1,0 +1,35 @@
+"""jaxslam: JAX-accelerated, differentiable probabilistic landmark SLAM.
+
+The library never changes JAX's configuration: enable float64 yourself
+(``jax.config.update("jax_enable_x64", True)``), as the CLI, tests and experiments do.
+"""
+
+from . import filters as filters, models as models, sim as sim
+from ._misc import wrap_angle as wrap_angle
+from ._solution import RESULTS as RESULTS
+from .filters import (
+    EKFSLAM as EKFSLAM,
+    AbstractFilter as AbstractFilter,
+    EKFInfo as EKFInfo,
+    EKFState as EKFState,
+    SaveAt as SaveAt,
+    Trace as Trace,
+    run_filter as run_filter,
+)
+from .models import (
+    AbstractMotionModel as AbstractMotionModel,
+    AbstractObservationModel as AbstractObservationModel,
+    Bicycle as Bicycle,
+    NoiseParams as NoiseParams,
+    RangeBearing as RangeBearing,
+    Unicycle as Unicycle,
+)
+from .sim import (
+    Measurements as Measurements,
+    Scenario as Scenario,
+    SimData as SimData,
+    Truth as Truth,
+    simulate as simulate,
+)
+
+__version__ = "0.1.0"

@@ -1,0 +1,50 @@
+"""Small numerical helpers shared by every module."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike
+
+
+def wrap_angle(a: ArrayLike) -> Array:
+    """Wrap an angle to [-pi, pi)."""
+    a = jnp.asarray(a)
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def symmetrize(P: Array) -> Array:
+    """Return (P + P^T) / 2 over the last two axes."""
+    return 0.5 * (P + jnp.swapaxes(P, -1, -2))
+
+
+def safe_norm(v: Array, axis: int = -1) -> tuple[Array, Array]:
+    """Euclidean norm with a finite gradient at zero ("double where").
+
+    Returns ``(norm, is_zero)``. Where ``v`` is zero the norm is 0 and its gradient is 0,
+    rather than NaN, so that masked-out branches evaluated at degenerate points (for example
+    an unused landmark slot at the vehicle's position) cannot poison reverse-mode gradients.
+    """
+    sq = jnp.sum(v * v, axis=axis)
+    tiny = jnp.finfo(sq.dtype).tiny
+    is_zero = sq <= tiny
+    safe_sq = jnp.where(is_zero, 1.0, sq)
+    return jnp.where(is_zero, 0.0, jnp.sqrt(safe_sq)), is_zero
+
+
+def safe_atan2(y: Array, x: Array) -> Array:
+    """atan2 with a finite (zero) gradient at the origin."""
+    is_zero = (x == 0) & (y == 0)
+    xs = jnp.where(is_zero, 1.0, x)
+    return jnp.where(is_zero, 0.0, jnp.arctan2(y, xs))
+
+
+def chol_solve_lower(L: Array, b: Array) -> Array:
+    """Solve L y = b for lower-triangular L (b may be a vector or a matrix)."""
+    import jax.scipy.linalg as jsl
+
+    return jsl.solve_triangular(L, b, lower=True)
+
+
+def default_float():
+    """The floating dtype JAX uses by default (float64 when x64 is enabled)."""
+    return jnp.zeros(()).dtype

@@ -1,0 +1,23 @@
+"""Failure codes carried by filter traces (optimistix style: enum values carry messages)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+
+
+class RESULTS(eqx.Enumeration):
+    """Outcome of a filter run. ``trace.result == RESULTS.successful`` for a good run."""
+
+    successful = ""
+    nonfinite = (
+        "The filter produced a non-finite value (NaN or inf): check the controls and observations "
+        "for NaN/inf and the noise parameters for positive-definiteness."
+    )
+    invalid_data = (
+        "The measurements contain NaN/inf controls or observations, a negative range or a "
+        "negative time step."
+    )
+    capacity_exceeded = (
+        "Landmark capacity exceeded: a new landmark was needed but every slot was in use; the "
+        "observation was dropped. Increase `capacity`."
+    )

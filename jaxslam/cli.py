@@ -1,0 +1,364 @@
+"""The ``jaxslam`` command line: ``montecarlo`` (the main job), ``simulate``, ``filter``."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("scenario (default: the embedded loop)")
+    g.add_argument("--landmarks", metavar="CSV", help="landmark CSV with header x,y")
+    g.add_argument("--waypoints", metavar="CSV", help="waypoint CSV with header x,y")
+    g.add_argument("--config", metavar="JSON", help="JSON object overriding scenario parameters")
+    g.add_argument("--loops", type=int, help="loops of the waypoint list (default 1)")
+
+
+def _filter_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("filter")
+    g.add_argument("--filter", default="ekf", choices=["ekf"], help="the SLAM filter (default ekf)")
+    g.add_argument("--association", default="nn", choices=["known", "nn"])
+    g.add_argument("--update", default="batch", choices=["batch", "sequential"])
+    g.add_argument("--capacity", type=int, help="landmark slots (default: number of landmarks)")
+    g.add_argument("--heading-sensor", action="store_true", help="fuse a known heading (0.01 deg)")
+    g.add_argument(
+        "--inflate-noise", action="store_true", help="filter noise 2Q, 8R (the reference option)"
+    )
+    g.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
+
+
+def _build_scenario(args):
+    from . import scenarios
+    from .data import load_scenario
+    from .sim import Scenario
+    from .sim._scenario import read_json_object
+
+    overrides = {}
+    if args.config:
+        overrides.update(read_json_object(args.config))
+    if args.loops is not None:
+        overrides["loops"] = args.loops
+    if (args.landmarks is None) != (args.waypoints is None):
+        raise SystemExit("jaxslam: error: --landmarks and --waypoints go together")
+    if args.landmarks:
+        lm = overrides.pop("landmarks", None)
+        wp = overrides.pop("waypoints", None)
+        if lm is not None or wp is not None:
+            raise SystemExit(
+                "jaxslam: error: landmarks/waypoints given both in --config and as CSV"
+            )
+        return load_scenario(args.landmarks, args.waypoints, **overrides)
+    if "landmarks" in overrides or "waypoints" in overrides:
+        return Scenario.from_dict({**scenarios.loop().config, **overrides})
+    return scenarios.loop(**overrides)
+
+
+def _build_filter(args, scenario):
+    from .filters import EKFSLAM
+
+    return EKFSLAM.from_scenario(
+        scenario,
+        capacity=args.capacity,
+        association=args.association,
+        update_mode=args.update,
+        heading_sensor=args.heading_sensor,
+    )
+
+
+def _filter_noise(args, scenario):
+    noise = scenario.noise()
+    return noise.scale(control=2.0, obs=8.0) if args.inflate_noise else noise
+
+
+class _Progress:
+    def __init__(self, label: str):
+        self.label = label
+        self.t0 = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, done: int, total: int) -> None:
+        width = 30
+        fill = int(width * done / total)
+        el = time.perf_counter() - self.t0
+        eta = el / done * (total - done) if done else float("nan")
+        msg = (
+            f"{self.label} [{'#' * fill}{'.' * (width - fill)}] {done}/{total} runs, "
+            f"{el:.1f}s, eta {eta:.1f}s"
+        )
+        print(
+            ("\r" if self.tty else "") + msg,
+            end="" if self.tty else "\n",
+            file=sys.stderr,
+            flush=True,
+        )
+        if self.tty and done == total:
+            print(file=sys.stderr)
+
+
+def cmd_montecarlo(args) -> int:
+    import jax.random as jr
+
+    from . import __version__, plot
+    from ._io import write_json, write_npz
+    from .montecarlo import montecarlo
+
+    if args.runs < 1:
+        raise SystemExit(f"jaxslam: error: --runs must be >= 1, got {args.runs}")
+    scenario = _build_scenario(args)
+    filt = _build_filter(args, scenario)
+    params = _filter_noise(args, scenario)
+    res = montecarlo(
+        filt,
+        params,
+        scenario,
+        runs=args.runs,
+        key=jr.key(args.seed),
+        chunk_size=args.chunk_size,
+        progress=None if args.quiet else _Progress("montecarlo"),
+    )
+    summary = {
+        "jaxslam_version": __version__,
+        "command": "montecarlo",
+        "filter": args.filter,
+        "association": args.association,
+        "update": args.update,
+        "heading_sensor": args.heading_sensor,
+        "inflate_noise": args.inflate_noise,
+        "seed": args.seed,
+        "dtype": "float32" if args.float32 else "float64",
+        "scenario": scenario.config,
+        "filter_noise_std": {
+            "control": np.asarray(params.control_std).tolist(),
+            "obs": np.asarray(params.obs_std).tolist(),
+        },
+        **res.summary(),
+    }
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    write_json(os.path.join(out, "summary.json"), summary)
+    ex = res.example
+    write_npz(
+        os.path.join(out, "results.npz"),
+        times=res.times,
+        anees_pose=res.anees_pose,
+        anees_position=res.anees_position,
+        nees_band=np.asarray(res.band(3)),
+        rmse_position=res.rmse_position,
+        rmse_heading=res.rmse_heading,
+        **{f"run_{k}": np.asarray(v) for k, v in res.per_run.items()},
+        **{f"example_{k}": np.asarray(v) for k, v in ex.items()},
+    )
+    plot.nees(
+        res.times,
+        res.anees_pose,
+        res.band(3),
+        os.path.join(out, "nees.png"),
+        title=f"Average pose NEES, {res.good_runs} runs ({args.filter}, {args.association})",
+    )
+    plot.slam_map(
+        os.path.join(out, "map.png"),
+        true_landmarks=np.asarray(scenario.landmarks),
+        est_means=ex["map_mean"],
+        est_covs=ex["map_cov"],
+        est_active=ex["map_active"],
+        true_path=ex["truth"],
+        est_path=ex["pose"],
+        title="Run 0: true and estimated map and path",
+    )
+    s = summary
+    print(
+        f"{s['runs']} runs x {s['epochs']} epochs: ANEES(pose) {s['anees_pose']:.3f} "
+        f"(band {s['nees_band'][0]:.3f}..{s['nees_band'][1]:.3f}, "
+        f"{100 * s['fraction_inside_band']:.1f}% of epochs inside), RMSE pos "
+        f"{s['rmse_position']:.3f} m, heading {math.degrees(s['rmse_heading']):.3f} deg, "
+        f"failed {s['failed_runs']}; compile {s['compile_seconds']:.1f} s, run "
+        f"{s['run_seconds']:.1f} s ({s['run_epochs_per_second']:.0f} run-epochs/s). -> {out}/"
+    )
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    import jax.random as jr
+
+    from ._io import write_npz
+    from .sim import simulate
+
+    scenario = _build_scenario(args)
+    d = simulate(jr.key(args.seed), scenario)
+    m, t = d.measurements, d.truth
+    write_npz(
+        args.out,
+        controls=np.asarray(m.controls),
+        dt=np.asarray(m.dt),
+        z=np.asarray(m.z),
+        valid=np.asarray(m.valid),
+        ids=np.asarray(m.ids),
+        heading=np.asarray(m.heading),
+        t=np.asarray(t.t),
+        truth_pose=np.asarray(t.pose),
+        landmarks=np.asarray(scenario.landmarks),
+        start_pose=np.asarray(scenario.params["start_pose"]),
+    )
+    print(
+        f"simulated {scenario.num_epochs} epochs ({scenario.num_epochs * scenario.steps_per_epoch} steps) -> {args.out}"
+    )
+    return 0
+
+
+def load_measurements_npz(path: str):
+    """Read a measurements ``.npz`` (the keys `jaxslam simulate` writes), checking every array."""
+    import jax.numpy as jnp
+
+    from .sim import Measurements
+
+    try:
+        f = np.load(path)
+    except FileNotFoundError:
+        raise SystemExit(f"jaxslam: error: {path}: no such file") from None
+    except Exception as e:  # noqa: BLE001 - report any unreadable file plainly
+        raise SystemExit(f"jaxslam: error: {path}: not a readable .npz file ({e})") from None
+    for k in ("controls", "z", "valid"):
+        if k not in f:
+            raise SystemExit(f"jaxslam: error: {path}: missing array `{k}`")
+    controls = np.asarray(f["controls"], dtype=float)
+    z = np.asarray(f["z"], dtype=float)
+    valid = np.asarray(f["valid"])
+    if controls.ndim != 3:
+        raise SystemExit(
+            f"jaxslam: error: {path}: `controls` must be (K, S, 2), got {controls.shape}"
+        )
+    if z.ndim != 3 or z.shape[2] != 2 or z.shape[0] != controls.shape[0]:
+        raise SystemExit(
+            f"jaxslam: error: {path}: `z` must be (K={controls.shape[0]}, M, 2), got {z.shape}"
+        )
+    if valid.shape != z.shape[:2]:
+        raise SystemExit(
+            f"jaxslam: error: {path}: `valid` must be {z.shape[:2]}, got {valid.shape}"
+        )
+    K, S = controls.shape[:2]
+    dt = np.asarray(f["dt"], dtype=float) if "dt" in f else None
+    if dt is None:
+        raise SystemExit(
+            f"jaxslam: error: {path}: missing array `dt` (step lengths, shape ({K}, {S}))"
+        )
+    ids = np.asarray(f["ids"]) if "ids" in f else np.full(z.shape[:2], -1)
+    heading = np.asarray(f["heading"], dtype=float) if "heading" in f else np.zeros(K)
+    bad = [
+        ("controls", ~np.isfinite(controls).all(axis=(1, 2))),
+        ("dt", ~np.isfinite(dt).all(axis=-1) | (dt < 0).any(axis=-1)),
+        ("z", (valid & ~np.isfinite(z).all(axis=-1)).any(axis=-1)),
+        ("z range", (valid & (z[..., 0] < 0)).any(axis=-1)),
+    ]
+    for name, rows in bad:
+        if rows.any():
+            k = int(np.argmax(rows))
+            what = "a negative range" if name == "z range" else "NaN/inf"
+            raise SystemExit(f"jaxslam: error: {path}: `{name.split()[0]}` has {what} at epoch {k}")
+    meas = Measurements(
+        jnp.asarray(controls),
+        jnp.asarray(dt),
+        jnp.asarray(z),
+        jnp.asarray(valid.astype(bool)),
+        jnp.asarray(ids.astype(np.int32)),
+        jnp.asarray(heading),
+    )
+    return meas, f
+
+
+def cmd_filter(args) -> int:
+    from ._io import write_npz
+    from .filters import run_filter
+
+    meas, f = load_measurements_npz(args.data)
+    scenario = _build_scenario(args)
+    if (
+        args.association == "known"
+        and not (np.asarray(meas.ids)[np.asarray(meas.valid)] >= 0).all()
+    ):
+        raise SystemExit(
+            "jaxslam: error: --association known needs `ids` >= 0 for every valid observation"
+        )
+    cap = args.capacity
+    if cap is None:
+        cap = int(max(scenario.num_landmarks, np.asarray(meas.ids).max(initial=-1) + 1, 1))
+        if args.association == "nn":
+            cap = max(cap, int(np.asarray(meas.valid).sum(axis=1).max(initial=0)) * 8, 64)
+    args.capacity = cap
+    filt = _build_filter(args, scenario)
+    pose0 = np.asarray(f["start_pose"], dtype=float) if "start_pose" in f else np.zeros(3)
+    tr = run_filter(filt, _filter_noise(args, scenario), meas, init_pose=pose0, throw=False)
+    from ._solution import RESULTS
+
+    means, covs, active, ids = filt.map_estimate(tr.final_state)
+    write_npz(
+        args.out,
+        t=np.asarray(f["t"]) if "t" in f else np.arange(1, meas.num_epochs + 1, dtype=float),
+        pose=np.asarray(tr.pose),
+        pose_cov=np.asarray(tr.pose_cov),
+        nis=np.asarray(tr.info.nis),
+        assoc=np.asarray(tr.info.assoc),
+        loglik=np.asarray(tr.info.loglik),
+        map_mean=np.asarray(means),
+        map_cov=np.asarray(covs),
+        map_active=np.asarray(active),
+        map_ids=np.asarray(ids),
+    )
+    code = int(tr.result._value)
+    if code != 0:
+        print(f"jaxslam: warning: filter failed: {RESULTS[code]}", file=sys.stderr)
+    print(
+        f"filtered {meas.num_epochs} epochs, {int(np.asarray(active).sum())} landmarks -> {args.out}"
+    )
+    return 0 if code == 0 else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxslam", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    mc = sub.add_parser("montecarlo", help="Monte Carlo consistency study (the main job)")
+    _scenario_args(mc)
+    _filter_args(mc)
+    mc.add_argument("--runs", type=int, default=100)
+    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument("--chunk-size", type=int, help="runs per compiled chunk (memory bound)")
+    mc.add_argument("--out", default="out", help="output folder (default ./out)")
+    mc.add_argument("--quiet", action="store_true", help="no progress bar")
+    mc.set_defaults(func=cmd_montecarlo)
+
+    si = sub.add_parser("simulate", help="simulate one run to an .npz")
+    _scenario_args(si)
+    si.add_argument("--float32", action="store_true")
+    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--out", default="sim.npz")
+    si.set_defaults(func=cmd_simulate)
+
+    fi = sub.add_parser("filter", help="run EKF-SLAM over measurements in an .npz")
+    _scenario_args(fi)
+    _filter_args(fi)
+    fi.add_argument("--data", required=True, help="measurements .npz (see README)")
+    fi.add_argument("--out", default="est.npz")
+    fi.set_defaults(func=cmd_filter)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import jax
+
+    if not getattr(args, "float32", False):
+        jax.config.update("jax_enable_x64", True)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"jaxslam: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,14 @@
+"""SLAM filters and the driver that runs them."""
+
+from ._association import (
+    DISCARDED as DISCARDED,
+    DROPPED as DROPPED,
+    INVALID as INVALID,
+    NEW as NEW,
+    expected_association as expected_association,
+    individual_compatibility as individual_compatibility,
+    nearest_neighbour as nearest_neighbour,
+)
+from ._base import AbstractFilter as AbstractFilter
+from ._driver import SaveAt as SaveAt, Trace as Trace, run_filter as run_filter
+from ._ekf import EKFSLAM as EKFSLAM, EKFInfo as EKFInfo, EKFState as EKFState

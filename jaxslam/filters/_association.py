@@ -1,0 +1,69 @@
+"""Data association with static shapes (SLAM_REFERENCE §4)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+# Association codes (non-negative values are landmark slots).
+NEW = -1  # start a new landmark
+DISCARDED = -2  # ambiguous: neither compatible nor clearly new
+INVALID = -3  # empty observation slot
+DROPPED = -4  # new landmark refused: capacity exceeded
+
+
+def individual_compatibility(
+    sensor, z: Float[Array, "M 2"], zhat: Float[Array, "N 2"], S: Float[Array, "N 2 2"]
+) -> tuple[Float[Array, "M N"], Float[Array, "M N"]]:
+    """NIS ``nu^T S^-1 nu`` and normalised distance ``NIS + ln det S`` of every observation
+    against every landmark slot."""
+    nu = jax.vmap(lambda zm: sensor.residual(zm, zhat))(z)  # (M, N, 2)
+    L = jnp.linalg.cholesky(S)
+    w = jax.vmap(
+        lambda nm: jax.vmap(lambda Lj, v: jax.scipy.linalg.solve_triangular(Lj, v, lower=True))(
+            L, nm
+        )
+    )(nu)
+    nis = jnp.sum(w * w, axis=-1)
+    logdet = 2 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+    return nis, nis + logdet[None, :]
+
+
+def nearest_neighbour(
+    nis: Float[Array, "M N"],
+    nd: Float[Array, "M N"],
+    active: Bool[Array, " N"],
+    valid: Bool[Array, " M"],
+    gate_accept: float,
+    gate_new: float,
+) -> Int[Array, " M"]:
+    """Nearest-neighbour association with individual compatibility gating.
+
+    For each observation, among the mapped landmarks with NIS < `gate_accept` pick the smallest
+    normalised distance; if there is none, start a new landmark only if the smallest NIS exceeds
+    `gate_new` (or the map is empty), else discard. All observations are associated against the
+    same (predicted) state, as in the reference simulator. `nis`, `nd` come from
+    `individual_compatibility`.
+    """
+    inf = jnp.asarray(jnp.inf, nis.dtype)
+    compatible = active[None, :] & (nis < gate_accept)
+    best = jnp.argmin(jnp.where(compatible, nd, inf), axis=1).astype(jnp.int32)
+    has = jnp.any(compatible, axis=1)
+    min_nis = jnp.min(jnp.where(active[None, :], nis, inf), axis=1)
+    decision = jnp.where(has, best, jnp.where(min_nis > gate_new, NEW, DISCARDED))
+    return jnp.where(valid, decision, INVALID).astype(jnp.int32)
+
+
+def expected_association(
+    active: Bool[Array, " N"],
+    slot_id: Int[Array, " N"],
+    ids: Int[Array, " M"],
+    valid: Bool[Array, " M"],
+) -> Int[Array, " M"]:
+    """The decision the true ids imply: the slot holding each observation's landmark, or `NEW`
+    if it is not mapped yet (`INVALID` for empty slots or unknown ids)."""
+    match = active[None, :] & (slot_id[None, :] == ids[:, None]) & (ids[:, None] >= 0)
+    slot = jnp.argmax(match, axis=1).astype(jnp.int32)
+    out = jnp.where(jnp.any(match, axis=1), slot, NEW)
+    return jnp.where(valid & (ids >= 0), out, INVALID).astype(jnp.int32)

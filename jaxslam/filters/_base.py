@@ -1,0 +1,101 @@
+"""The filter interface: an init / predict / update triple of pure functions."""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+from jaxtyping import Array, Float, PRNGKeyArray, PyTree
+
+from .._solution import RESULTS
+from ..models import NoiseParams
+from ..sim import Measurements
+
+
+class AbstractFilter(eqx.Module):
+    """A recursive Bayesian SLAM filter (SLAM_REFERENCE §1): a time update and a measurement
+    update of the joint posterior over pose and map, held in a filter-specific state pytree.
+
+    A filter is three pure functions plus two read-outs. `jaxslam.run_filter` drives any filter
+    over a `Measurements` pytree with one ``lax.scan``; the kernels are plain (not jitted) so
+    users can compose them.
+    """
+
+    @abc.abstractmethod
+    def init(
+        self,
+        params: NoiseParams,
+        pose: Float[Array, 3],
+        pose_cov: Float[Array, "3 3"],
+        *,
+        key: PRNGKeyArray | None = None,
+    ) -> PyTree:
+        """The state before the first epoch: pose mean and covariance, an empty map.
+
+        **Arguments:**
+
+        - `params`: the filter's noise parameters.
+        - `pose`, `pose_cov`: the initial pose estimate and its covariance.
+        - `key`: randomness for filters that sample (ignored by the EKF).
+        """
+
+    @abc.abstractmethod
+    def predict(
+        self,
+        state: PyTree,
+        params: NoiseParams,
+        controls: Float[Array, "S c"],
+        dt: Float[Array, " S"],
+        *,
+        key: PRNGKeyArray | None = None,
+    ) -> PyTree:
+        """The time update over the ``S`` control steps of one epoch.
+
+        **Arguments:**
+
+        - `state`: the filter state.
+        - `params`: the filter's noise parameters (control noise per step).
+        - `controls`, `dt`: the (noisy) controls of each step and the step lengths.
+        - `key`: randomness for filters that sample.
+
+        **Returns:** the predicted state.
+        """
+
+    @abc.abstractmethod
+    def update(
+        self,
+        state: PyTree,
+        params: NoiseParams,
+        meas: Measurements,
+        *,
+        key: PRNGKeyArray | None = None,
+    ) -> tuple[PyTree, PyTree]:
+        """The measurement update with one epoch's observations (association included).
+
+        **Arguments:**
+
+        - `state`: the predicted state.
+        - `params`: the filter's noise parameters.
+        - `meas`: one epoch of `Measurements` (no leading axis).
+        - `key`: randomness for filters that sample or resample.
+
+        **Returns:** ``(state, info)``: the updated state and a per-epoch information pytree
+        (NIS, association decisions, log-likelihood, ...).
+        """
+
+    @abc.abstractmethod
+    def pose_estimate(self, state: PyTree) -> tuple[Float[Array, 3], Float[Array, "3 3"]]:
+        """The pose estimate ``(mean, covariance)`` used for metrics."""
+
+    @abc.abstractmethod
+    def map_estimate(self, state: PyTree) -> tuple[Array, Array, Array, Array]:
+        """The map ``(means (N, 2), covs (N, 2, 2), active (N,), true_ids (N,))``."""
+
+    @abc.abstractmethod
+    def result(self, state: PyTree) -> RESULTS:
+        """The failure code of a (final) state: non-finite values, capacity exceeded, ..."""
+
+    @property
+    def needs_key(self) -> bool:
+        """Whether `predict`/`update` draw random numbers (then `run_filter` needs a key)."""
+        return False

@@ -1,0 +1,154 @@
+"""One ``lax.scan`` driver for every filter."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+from jaxtyping import Array, PRNGKeyArray, PyTree
+
+from .._solution import RESULTS
+from ..models import NoiseParams
+from ..sim import Measurements
+from ._base import AbstractFilter
+
+
+class SaveAt(eqx.Module):
+    """What `run_filter` stores at every epoch (diffrax style).
+
+    By default the pose mean and covariance and the update information (NIS, association,
+    log-likelihood); the full filter state only on request, since with ``N`` landmarks it is
+    ``O(N^2)`` per epoch. `fn`, if given, maps ``(filter, state, info)`` to any extra pytree to
+    store (e.g. one landmark block).
+    """
+
+    pose: bool = True
+    info: bool = True
+    state: bool = False
+    fn: Callable[[AbstractFilter, Any, Any], PyTree] | None = None
+
+
+class Trace(eqx.Module):
+    """The output of `run_filter`. Per-epoch fields have leading axis ``K`` and are ``None`` when
+    not requested in `SaveAt`."""
+
+    pose: Array | None  # (K, 3) pose mean after each epoch's update
+    pose_cov: Array | None  # (K, 3, 3)
+    info: PyTree | None  # the filter's per-epoch information (e.g. `EKFInfo`)
+    states: PyTree | None  # the full state after each epoch
+    extra: PyTree | None  # whatever `SaveAt.fn` returned
+    final_state: PyTree
+    result: RESULTS
+
+
+def check_measurements(filt: AbstractFilter, data: Measurements) -> None:
+    """Eager shape checks with messages that name the problem."""
+    if not isinstance(data, Measurements):
+        raise TypeError(
+            f"run_filter: `data` must be a jaxslam.Measurements, got {type(data).__name__}"
+        )
+    c = data.controls.shape
+    if len(c) != 3:
+        raise ValueError(f"run_filter: controls must have shape (K, S, c), got {c}")
+    K, S, cd = c
+    motion = getattr(filt, "motion", None)
+    if motion is not None and cd != motion.control_dim:
+        raise ValueError(
+            f"run_filter: controls have {cd} components but {type(motion).__name__} takes "
+            f"{motion.control_dim}"
+        )
+    expect = {"dt": (K, S), "heading": (K,)}
+    for name, shape in expect.items():
+        got = getattr(data, name).shape
+        if got != shape:
+            raise ValueError(f"run_filter: `{name}` must have shape {shape}, got {got}")
+    zs = data.z.shape
+    if len(zs) != 3 or zs[0] != K or zs[2] != 2:
+        raise ValueError(f"run_filter: `z` must have shape (K={K}, M, 2), got {zs}")
+    for name in ("valid", "ids"):
+        got = getattr(data, name).shape
+        if got != zs[:2]:
+            raise ValueError(f"run_filter: `{name}` must have shape {zs[:2]}, got {got}")
+    if data.valid.dtype != jnp.bool_:
+        raise ValueError(f"run_filter: `valid` must be boolean, got {data.valid.dtype}")
+    if not jnp.issubdtype(data.ids.dtype, jnp.integer):
+        raise ValueError(f"run_filter: `ids` must be integer, got {data.ids.dtype}")
+
+
+@eqx.filter_jit
+def run_filter(
+    filt: AbstractFilter,
+    params: NoiseParams,
+    data: Measurements,
+    *,
+    init_pose: Array | None = None,
+    init_cov: Array | None = None,
+    key: PRNGKeyArray | None = None,
+    saveat: SaveAt = SaveAt(),
+    throw: bool = True,
+) -> Trace:
+    """Run a filter over a sequence of measurement epochs with one ``lax.scan``.
+
+    **Arguments:**
+
+    - `filt`: any `AbstractFilter` (`EKFSLAM`, ...).
+    - `params`: the filter's `NoiseParams`.
+    - `data`: `Measurements` with leading axis ``K`` (e.g. ``simulate(...).measurements``).
+    - `init_pose`, `init_cov`: the initial pose estimate (default: zeros, the reference's known
+      start) and covariance (default: zero).
+    - `key`: PRNG key for filters that sample (required by them, ignored by the EKF).
+    - `saveat`: what to store per epoch (`SaveAt`).
+    - `throw`: raise on failure (non-finite values, invalid data, capacity exceeded). Under
+      ``vmap`` one failed run would raise for all, so Monte Carlo studies pass ``throw=False``
+      and read `Trace.result` per run.
+
+    **Returns:** a `Trace`.
+    """
+    check_measurements(filt, data)
+    dtype = data.controls.dtype
+    pose0 = jnp.zeros(3, dtype) if init_pose is None else jnp.asarray(init_pose, dtype)
+    cov0 = jnp.zeros((3, 3), dtype) if init_cov is None else jnp.asarray(init_cov, dtype)
+    if filt.needs_key and key is None:
+        raise ValueError(f"run_filter: {type(filt).__name__} samples and needs `key=`")
+    K = data.controls.shape[0]
+    if key is None:
+        k0, keys = None, None
+    else:
+        k0, kr = jr.split(key)
+        keys = jr.split(kr, (K, 2))
+    state0 = filt.init(params, pose0, cov0, key=k0)
+
+    def body(state, xs):
+        meas, ks = xs
+        kp, ku = (None, None) if ks is None else (ks[0], ks[1])
+        state = filt.predict(state, params, meas.controls, meas.dt, key=kp)
+        state, info = filt.update(state, params, meas, key=ku)
+        out = {}
+        if saveat.pose:
+            out["pose"] = filt.pose_estimate(state)
+        if saveat.info:
+            out["info"] = info
+        if saveat.state:
+            out["state"] = state
+        if saveat.fn is not None:
+            out["extra"] = saveat.fn(filt, state, info)
+        return state, out
+
+    final, out = jax.lax.scan(body, state0, (data, keys))
+    result = filt.result(final)
+    if throw:
+        final = result.error_if(final, result != RESULTS.successful)
+    pose, pose_cov = out["pose"] if "pose" in out else (None, None)
+    return Trace(
+        pose=pose,
+        pose_cov=pose_cov,
+        info=out.get("info"),
+        states=out.get("state"),
+        extra=out.get("extra"),
+        final_state=final,
+        result=result,
+    )

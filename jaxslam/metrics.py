@@ -1,0 +1,140 @@
+"""Statistics that judge a filter (SLAM_REFERENCE §5)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._misc import wrap_angle
+
+# -- chi-square quantiles, computed (no tables, no scipy) ----------------------------------------
+
+
+def _gammainc_lower_regularized(a: float, x: float) -> float:
+    """P(a, x) by its series (x < a + 1) or continued fraction (Numerical Recipes 6.2)."""
+    if x <= 0:
+        return 0.0
+    lg = math.lgamma(a)
+    if x < a + 1:
+        term = total = 1.0 / a
+        ap = a
+        for _ in range(100000):
+            ap += 1
+            term *= x / ap
+            total += term
+            if abs(term) < abs(total) * 1e-16:
+                break
+        return total * math.exp(-x + a * math.log(x) - lg)
+    tiny = 1e-300
+    b = x + 1 - a
+    c = 1 / tiny
+    d = 1 / b
+    h = d
+    for i in range(1, 100000):
+        an = -i * (i - a)
+        b += 2
+        d = an * d + b
+        d = tiny if abs(d) < tiny else d
+        c = b + an / c
+        c = tiny if abs(c) < tiny else c
+        d = 1 / d
+        delta = d * c
+        h *= delta
+        if abs(delta - 1) < 1e-16:
+            break
+    return 1.0 - math.exp(-x + a * math.log(x) - lg) * h
+
+
+def chi2_cdf(x: float, dof: float) -> float:
+    """The chi-square CDF."""
+    return _gammainc_lower_regularized(dof / 2.0, x / 2.0)
+
+
+def chi2_ppf(p: float, dof: float) -> float:
+    """The chi-square quantile function (bisection on the CDF to machine precision)."""
+    if not 0 < p < 1:
+        raise ValueError(f"chi2_ppf: p must be in (0, 1), got {p}")
+    if not dof > 0:
+        raise ValueError(f"chi2_ppf: dof must be > 0, got {dof}")
+    lo, hi = 0.0, max(1.0, dof)
+    while chi2_cdf(hi, dof) < p:
+        hi *= 2
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_cdf(mid, dof) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-14 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+def nees_band(runs: int, dof: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Two-sided band for the average NEES over ``runs`` runs of a ``dof``-dimensional state:
+    ``[chi2_{runs*dof}((1-c)/2) / runs, chi2_{runs*dof}((1+c)/2) / runs]``."""
+    if runs < 1:
+        raise ValueError(f"nees_band: runs must be >= 1, got {runs}")
+    a = (1 - confidence) / 2
+    n = runs * dof
+    return chi2_ppf(a, n) / runs, chi2_ppf(1 - a, n) / runs
+
+
+# -- per-run statistics (pure JAX, vmappable) -----------------------------------------------------
+
+
+def pose_error(truth: Float[Array, "*K 3"], estimate: Float[Array, "*K 3"]) -> Array:
+    """``truth - estimate`` with the heading wrapped."""
+    e = truth - estimate
+    return e.at[..., 2].set(wrap_angle(e[..., 2]))
+
+
+def nees(error: Float[Array, "*K d"], cov: Float[Array, "*K d d"]) -> Array:
+    """Normalised estimation error squared ``e^T P^-1 e`` (NaN where ``P`` is not PD)."""
+    L = jnp.linalg.cholesky(cov)
+    w = jax.scipy.linalg.solve_triangular(L, error[..., None], lower=True)[..., 0]
+    return jnp.sum(w * w, axis=-1)
+
+
+def align_rigid(est: Float[Array, "K 2"], ref: Float[Array, "K 2"]) -> tuple[Array, Array]:
+    """Best rigid 2-D alignment (rotation ``theta``, translation ``t``) of ``est`` onto ``ref``
+    in the least-squares sense (Horn/Umeyama without scale)."""
+    ce, cr = jnp.mean(est, axis=0), jnp.mean(ref, axis=0)
+    a, b = est - ce, ref - cr
+    theta = jnp.arctan2(jnp.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), jnp.sum(a * b))
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    Rm = jnp.array([[c, -s], [s, c]])
+    return theta, cr - Rm @ ce
+
+
+def ate(est: Float[Array, "K 2"], ref: Float[Array, "K 2"]) -> Array:
+    """Absolute trajectory error: position RMSE after the best rigid alignment."""
+    theta, t = align_rigid(est, ref)
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    aligned = est @ jnp.array([[c, s], [-s, c]]) + t
+    return jnp.sqrt(jnp.mean(jnp.sum((aligned - ref) ** 2, axis=-1)))
+
+
+def landmark_rmse(
+    means: Float[Array, "N 2"], active: Array, true_ids: Array, landmarks: Float[Array, "L 2"]
+) -> Array:
+    """RMSE of the mapped landmarks against the true positions via the association ``true_ids``
+    (slots with ``true_ids < 0`` or inactive are ignored; NaN if none)."""
+    ok = active & (true_ids >= 0)
+    truth = landmarks[jnp.clip(true_ids, 0, landmarks.shape[0] - 1)]
+    sq = jnp.where(ok, jnp.sum((means - truth) ** 2, axis=-1), 0.0)
+    n = jnp.sum(ok)
+    return jnp.where(n > 0, jnp.sqrt(jnp.sum(sq) / jnp.maximum(n, 1)), jnp.nan)
+
+
+def fraction_inside(series: np.ndarray, band: tuple[float, float]) -> float:
+    """Fraction of the finite entries of ``series`` inside ``band``."""
+    s = np.asarray(series)
+    s = s[np.isfinite(s)]
+    if s.size == 0:
+        return float("nan")
+    return float(np.mean((s >= band[0]) & (s <= band[1])))

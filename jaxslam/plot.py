@@ -1,0 +1,87 @@
+"""Figures (matplotlib only, imported lazily: ``import jaxslam.plot``)."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ._io import atomic_path  # noqa: E402
+
+
+def _save(fig, path):
+    with atomic_path(path) as tmp:
+        fig.savefig(
+            tmp, dpi=120, bbox_inches="tight", format=os.path.splitext(path)[1][1:] or "png"
+        )
+    plt.close(fig)
+
+
+def nees(times, anees, band, path, *, title="Average pose NEES", label="filter", dof=3):
+    """Average NEES over time with its chi-square band."""
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(times, anees, lw=1, label=label)
+    ax.axhspan(band[0], band[1], color="tab:green", alpha=0.2, label="95% band")
+    ax.axhline(dof, color="k", lw=0.5, ls="--")
+    ax.set_yscale("log")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(f"average NEES ({dof} dof)")
+    ax.set_title(title)
+    ax.legend(loc="upper left")
+    ax.grid(alpha=0.3, which="both")
+    _save(fig, path)
+
+
+def ellipse_points(mean, cov, nsigma=2.0, n=48):
+    """Points of the ``nsigma`` covariance ellipse of a 2-D Gaussian."""
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    w = np.sqrt(np.clip(w, 0, None))
+    t = np.linspace(0, 2 * np.pi, n)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    return (mean[:, None] + nsigma * V @ (w[:, None] * circle)).T
+
+
+def slam_map(
+    path,
+    *,
+    true_landmarks=None,
+    est_means=None,
+    est_covs=None,
+    est_active=None,
+    true_path=None,
+    est_path=None,
+    extra_path=None,
+    extra_label="GPS",
+    title="Map",
+):
+    """True and estimated landmarks (with 2-sigma ellipses) and paths."""
+    fig, ax = plt.subplots(figsize=(7, 7))
+    if true_path is not None:
+        ax.plot(true_path[:, 0], true_path[:, 1], color="0.5", lw=1, label="true path")
+    if extra_path is not None:
+        ax.plot(
+            extra_path[:, 0], extra_path[:, 1], ".", color="tab:green", ms=1.5, label=extra_label
+        )
+    if est_path is not None:
+        ax.plot(est_path[:, 0], est_path[:, 1], color="tab:red", lw=1, label="estimated path")
+    if true_landmarks is not None:
+        ax.plot(true_landmarks[:, 0], true_landmarks[:, 1], "k+", ms=8, label="true landmarks")
+    if est_means is not None:
+        act = np.ones(len(est_means), bool) if est_active is None else np.asarray(est_active)
+        m = np.asarray(est_means)[act]
+        ax.plot(m[:, 0], m[:, 1], "b.", ms=4, label="estimated landmarks")
+        if est_covs is not None:
+            for mu, P in zip(m, np.asarray(est_covs)[act]):
+                e = ellipse_points(mu, P)
+                ax.plot(e[:, 0], e[:, 1], "b-", lw=0.6)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title + " (ellipses: 2 sigma)" if est_covs is not None else title)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    _save(fig, path)

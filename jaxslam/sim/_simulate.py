@@ -1,0 +1,101 @@
+"""Noisy controls and observations along a scenario's course (the reference simulator)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from .._misc import wrap_angle
+from ..models import NoiseParams
+from ._scenario import Scenario
+
+
+class Measurements(eqx.Module):
+    """What a filter sees, one row per observation epoch (leading axis ``K``).
+
+    - `controls` ``(K, S, c)``: the noisy controls of the ``S`` steps before each epoch;
+    - `dt` ``(K, S)``: the length of each of those steps (s);
+    - `z` ``(K, M, 2)``: range-bearing observations in ``M`` padded slots;
+    - `valid` ``(K, M)``: which slots hold an observation;
+    - `ids` ``(K, M)``: true landmark id of each observation (``-1`` where unknown or invalid);
+    - `heading` ``(K,)``: a heading measurement (used only with the known-heading sensor).
+    """
+
+    controls: Float[Array, "*K S c"]
+    dt: Float[Array, "*K S"]
+    z: Float[Array, "*K M 2"]
+    valid: Bool[Array, "*K M"]
+    ids: Int[Array, "*K M"]
+    heading: Float[Array, "*K"]
+
+    @property
+    def num_epochs(self) -> int:
+        return int(self.z.shape[-3])
+
+
+class Truth(eqx.Module):
+    """Ground truth at each epoch: `pose` ``(K, 3)`` and time `t` ``(K,)`` in seconds."""
+
+    pose: Float[Array, "*K 3"]
+    t: Float[Array, "*K"]
+
+
+class SimData(eqx.Module):
+    """One simulated run: `measurements` for the filter and `truth` for the metrics."""
+
+    measurements: Measurements
+    truth: Truth
+
+
+def simulate_epoch(
+    key: PRNGKeyArray, k: Int[Array, ""], scenario: Scenario, noise: NoiseParams
+) -> SimData:
+    """Measurements and truth of observation epoch ``k`` (0-based) of one run."""
+    S = scenario.steps_per_epoch
+    k_u, k_z, k_h = jr.split(key, 3)
+    true_u = jax.lax.dynamic_slice_in_dim(scenario.course_controls, k * S, S)
+    dtype = true_u.dtype
+    controls = true_u + jr.normal(k_u, true_u.shape, dtype) * noise.control_std
+    pose = scenario.course_poses[(k + 1) * S]
+    sensor = scenario.sensor()
+    visible = sensor.visible(pose, scenario.landmarks)
+    (ids,) = jnp.nonzero(visible, size=scenario.max_obs, fill_value=-1)
+    valid = ids >= 0
+    z_true = jax.vmap(sensor, (None, 0))(pose, scenario.landmarks[jnp.maximum(ids, 0)])
+    z = z_true + jr.normal(k_z, z_true.shape, dtype) * noise.obs_std
+    z = z.at[:, 1].set(wrap_angle(z[:, 1]))
+    z = jnp.where(valid[:, None], z, 0.0)
+    sigma_h = jnp.deg2rad(scenario.params["sigma_heading_deg"])
+    heading = wrap_angle(pose[2] + sigma_h * jr.normal(k_h, (), dtype))
+    dt = jnp.full((S,), scenario.params["dt"], dtype)
+    t = (k + 1) * S * scenario.params["dt"]
+    meas = Measurements(controls, dt, z, valid, ids.astype(jnp.int32), heading)
+    return SimData(meas, Truth(pose, jnp.asarray(t, dtype)))
+
+
+def simulate(key: PRNGKeyArray, scenario: Scenario, noise: NoiseParams | None = None) -> SimData:
+    """Simulate one run of a scenario.
+
+    The true vehicle drives the scenario's (deterministic) course; the filter's controls are the
+    true ``(V, G)`` plus white noise ``N(0, Q)`` at every step, and every ``obs_every`` steps the
+    visible landmarks (sorted by id, padded to ``scenario.max_obs`` slots) are observed with noise
+    ``N(0, R)``. Epoch ``k`` uses the key ``jax.random.fold_in(key, k)``, so the result is
+    deterministic given ``key`` and independent of how epochs are batched. ``jax.vmap`` over keys
+    gives a Monte Carlo batch.
+
+    **Arguments:**
+
+    - `key`: a PRNG key.
+    - `scenario`: the `Scenario`.
+    - `noise`: the true noise (default: `scenario.noise()`).
+
+    **Returns:** a `SimData` with leading axis ``K = scenario.num_epochs``.
+    """
+    if noise is None:
+        noise = scenario.noise()
+    ks = jnp.arange(scenario.num_epochs)
+    keys = jax.vmap(jr.fold_in, (None, 0))(key, ks)
+    return jax.vmap(simulate_epoch, (0, 0, None, None))(keys, ks, scenario, noise)
