@@ -4,7 +4,14 @@ The library never changes JAX's configuration: enable float64 yourself
 (``jax.config.update("jax_enable_x64", True)``), as the CLI, tests and experiments do.
 """
 
-from . import filters as filters, models as models, sim as sim
+from . import (
+    data as data,
+    filters as filters,
+    metrics as metrics,
+    models as models,
+    scenarios as scenarios,
+    sim as sim,
+)
 from ._misc import wrap_angle as wrap_angle
 from ._solution import RESULTS as RESULTS
 from .filters import (
@@ -24,6 +31,7 @@ from .models import (
     RangeBearing as RangeBearing,
     Unicycle as Unicycle,
 )
+from .montecarlo import MonteCarloResult as MonteCarloResult, montecarlo as montecarlo
 from .sim import (
     Measurements as Measurements,
     Scenario as Scenario,

@@ -188,7 +188,7 @@ class EKFSLAM(AbstractFilter):
         R = params.R.astype(state.mean.dtype)
         valid = meas.valid
         z = jnp.where(valid[:, None], meas.z, 0.0)
-        bad = jnp.any(valid[:, None] & ~jnp.isfinite(meas.z)) | jnp.any(valid & (meas.z[:, 0] < 0))
+        bad = jnp.any(valid & ~self.sensor.is_valid(meas.z))
         state = eqx.tree_at(lambda s: s.bad_data, state, state.bad_data | bad)
         if self.heading_sensor:
             state = self._update_heading(state, meas.heading)

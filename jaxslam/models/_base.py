@@ -6,6 +6,7 @@ import abc
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
@@ -60,6 +61,10 @@ class AbstractObservationModel(eqx.Module):
     @abc.abstractmethod
     def visible(self, pose: Float[Array, 3], landmarks: Float[Array, "n 2"]) -> Array:
         """Boolean mask of the landmarks the sensor can see from ``pose``."""
+
+    def is_valid(self, z: Float[Array, "*M o"]) -> Array:
+        """Whether each observation is well formed (default: finite)."""
+        return jnp.all(jnp.isfinite(z), axis=-1)
 
     def jacobians(
         self, pose: Float[Array, 3], landmark: Float[Array, 2]

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from typing import ClassVar
+
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -14,7 +16,7 @@ class Bicycle(AbstractMotionModel):
     """
 
     wheelbase: Float[Array, ""]
-    control_dim = 2
+    control_dim: ClassVar[int] = 2
 
     def __init__(self, wheelbase: ArrayLike = 4.0):
         """**Arguments:** `wheelbase`: distance between the axles in metres (> 0)."""

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from typing import ClassVar
+
 import jax.numpy as jnp
 
 from .._misc import safe_atan2, safe_norm, wrap_angle
@@ -18,7 +20,7 @@ class RangeBearing(AbstractObservationModel):
 
     max_range: float
     half_fov: float
-    obs_dim = 2
+    obs_dim: ClassVar[int] = 2
 
     def __init__(self, max_range: float = 30.0, half_fov: float = float(jnp.pi / 2)):
         """**Arguments:**
@@ -37,6 +39,9 @@ class RangeBearing(AbstractObservationModel):
         d = landmark - pose[:2]
         r, _ = safe_norm(d)
         return jnp.stack([r, wrap_angle(safe_atan2(d[1], d[0]) - pose[2])])
+
+    def is_valid(self, z):
+        return jnp.all(jnp.isfinite(z), axis=-1) & (z[..., 0] >= 0)
 
     def residual(self, z, z_pred):
         nu = z - z_pred

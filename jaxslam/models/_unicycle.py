@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from typing import ClassVar
+
 import jax.numpy as jnp
 
 from .._misc import wrap_angle
@@ -10,7 +12,7 @@ class Unicycle(AbstractMotionModel):
     """A unicycle, control ``(v, omega)``: ``x += v dt cos(phi)``, ``y += v dt sin(phi)``,
     ``phi += omega dt``."""
 
-    control_dim = 2
+    control_dim: ClassVar[int] = 2
 
     def __call__(self, pose, control, dt):
         v, w = control[0], control[1]
