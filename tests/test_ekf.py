@@ -8,10 +8,10 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+import numpy_reference as ref
 import pytest
 
 import jaxslam as js
-import numpy_reference as ref
 from jaxslam.models import AbstractMotionModel, AbstractObservationModel
 
 WB, DT = 4.0, 0.025
@@ -81,12 +81,19 @@ def test_update_and_augment_equal_numpy_reference(seed, mode, form):
     """Known association: two re-observed landmarks (slots 0, 2), one new, one empty slot."""
     rng = np.random.default_rng(10 + seed)
     x, P, state = random_state(rng, 3, 6)
-    ekf = js.EKFSLAM(js.Bicycle(WB), js.RangeBearing(), 6, association="known", update_mode=mode, form=form)
-    z_old = [ref.range_bearing(x[:3], x[3 + 2 * i : 5 + 2 * i]) + rng.normal(size=2) * [0.1, 0.02] for i in (0, 2)]
+    ekf = js.EKFSLAM(
+        js.Bicycle(WB), js.RangeBearing(), 6, association="known", update_mode=mode, form=form
+    )
+    z_old = [
+        ref.range_bearing(x[:3], x[3 + 2 * i : 5 + 2 * i]) + rng.normal(size=2) * [0.1, 0.02]
+        for i in (0, 2)
+    ]
     z_new = np.array([12.0, 0.4])
     z = np.stack(z_old + [z_new, np.zeros(2)])
     st, info = ekf.update(state, NOISE, epoch(z, [True, True, True, False], [0, 2, 3, -1]))
-    xr, Pr = ref.ekf_update(x, P, np.stack(z_old), np.array([0, 2]), R, batch=(mode == "batch"), form=form)
+    xr, Pr = ref.ekf_update(
+        x, P, np.stack(z_old), np.array([0, 2]), R, batch=(mode == "batch"), form=form
+    )
     xr, Pr = ref.ekf_augment(xr, Pr, z_new, R)
     n = len(xr)
     np.testing.assert_allclose(st.mean[:n], xr, atol=1e-10)
@@ -109,10 +116,14 @@ def test_nearest_neighbour_equals_numpy_reference():
     z.append(np.array([20.0, -1.0]))  # far from any landmark: new
     z = np.stack(z)
     ekf = js.EKFSLAM(js.Bicycle(WB), js.RangeBearing(), 8, association="nn")
-    _, info = ekf.update(state, NOISE, epoch(np.vstack([z, np.zeros((1, 2))]), [1, 1, 1, 0], [-1] * 4))
+    _, info = ekf.update(
+        state, NOISE, epoch(np.vstack([z, np.zeros((1, 2))]), [1, 1, 1, 0], [-1] * 4)
+    )
     *_, rinfo = ref.nn_associate(x, P, z, R)
     np.testing.assert_array_equal(np.asarray(info.assoc)[:3], [1, 3, js.filters.NEW])
-    np.testing.assert_array_equal(np.asarray(info.assoc)[:3], np.asarray(rinfo["assoc"] if isinstance(rinfo, dict) else rinfo))
+    np.testing.assert_array_equal(
+        np.asarray(info.assoc)[:3], np.asarray(rinfo["assoc"] if isinstance(rinfo, dict) else rinfo)
+    )
 
 
 @pytest.mark.parametrize("association", ["known", "nn"])
@@ -124,7 +135,13 @@ def test_full_run_equals_numpy_reference(webmap, association):
     ekf = js.EKFSLAM.from_scenario(webmap, association=association)
     tr = js.run_filter(ekf, NOISE, m)
     out = ref.run_ekf_slam(
-        np.asarray(m.controls), DT, WB, Q, np.asarray(m.z), np.asarray(m.valid), R,
+        np.asarray(m.controls),
+        DT,
+        WB,
+        Q,
+        np.asarray(m.z),
+        np.asarray(m.valid),
+        R,
         ids=np.asarray(m.ids) if association == "known" else None,
     )
     np.testing.assert_allclose(tr.pose, out["pose"], atol=1e-9)
@@ -182,8 +199,12 @@ def linear_problem(K=40, N=3, seed=0):
                 z[k, j] = lm[j] - p + rng.normal(size=2) * r
                 valid[k, j] = True
     meas = js.Measurements(
-        controls=jnp.asarray(u), dt=jnp.full((K, S), DT), z=jnp.asarray(z), valid=jnp.asarray(valid),
-        ids=jnp.asarray(np.where(valid, np.arange(N), -1), jnp.int32), heading=jnp.zeros(K),
+        controls=jnp.asarray(u),
+        dt=jnp.full((K, S), DT),
+        z=jnp.asarray(z),
+        valid=jnp.asarray(valid),
+        ids=jnp.asarray(np.where(valid, np.arange(N), -1), jnp.int32),
+        heading=jnp.zeros(K),
     )
     return meas, u, z, valid, q, r
 
@@ -261,7 +282,9 @@ def test_linear_gaussian_convergence_properties():
         b = blocks[i] + blocks[j]
         det = np.linalg.det(C[first:][:, b][:, :, b])
         assert np.all(np.diff(det) <= 1e-12 * det[:-1]), f"pair ({i},{j}) determinant increased"
-        corr = C[-1, blocks[i][0], blocks[j][0]] / np.sqrt(C[-1, blocks[i][0], blocks[i][0]] * C[-1, blocks[j][0], blocks[j][0]])
+        corr = C[-1, blocks[i][0], blocks[j][0]] / np.sqrt(
+            C[-1, blocks[i][0], blocks[i][0]] * C[-1, blocks[j][0], blocks[j][0]]
+        )
         assert corr > 0.9, f"correlation of landmarks {i},{j} is {corr:.3f}, not tending to 1"
 
 

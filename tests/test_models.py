@@ -3,10 +3,10 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy_reference as ref
 import pytest
 
 import jaxslam as js
-import numpy_reference as ref
 
 rng = np.random.default_rng(0)
 POSES = [np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-3, 3)]) for _ in range(5)]
@@ -26,7 +26,9 @@ def test_motion_jacobians_match_autodiff(model, pose):
 @pytest.mark.parametrize("pose", POSES)
 def test_motion_models_match_numpy_reference(pose):
     u = np.array([3.0, -0.2])
-    np.testing.assert_allclose(js.Bicycle(4.0)(pose, u, 0.025), ref.bicycle(pose, u, 0.025, 4.0), atol=1e-14)
+    np.testing.assert_allclose(
+        js.Bicycle(4.0)(pose, u, 0.025), ref.bicycle(pose, u, 0.025, 4.0), atol=1e-14
+    )
     np.testing.assert_allclose(js.Unicycle()(pose, u, 0.1), ref.unicycle(pose, u, 0.1), atol=1e-14)
 
 

@@ -170,7 +170,8 @@ class Scenario(eqx.Module):
 
 def read_json_object(path: str | os.PathLike) -> dict[str, Any]:
     """Read a JSON object, reporting file, line and column of a syntax error."""
-    text = open(path, encoding="utf-8").read()
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
     try:
         obj = json.loads(text)
     except json.JSONDecodeError as e:

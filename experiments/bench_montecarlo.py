@@ -1,0 +1,86 @@
+"""Benchmark: Monte Carlo EKF-SLAM (reference map, nearest-neighbour association, one loop),
+jaxslam against a plain-numpy per-run loop of the same filter, side by side in one process.
+
+    python experiments/bench_montecarlo.py [--data ../shared/data/bailey_webmap] [--runs 1 100 1000]
+
+Prints run-epochs per second for both and their ratio, and the compile time; writes
+``bench_montecarlo.json`` next to the given ``--out``. The numpy loop is timed on a few runs
+(its cost per run-epoch does not depend on how many runs there are: it is a loop over runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.random as jr  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxslam as js  # noqa: E402
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
+import numpy_reference as ref  # noqa: E402
+
+
+def numpy_rate(scn, runs: int) -> float:
+    """Run-epochs per second of the plain numpy per-run loop (same data as jaxslam's runs)."""
+    noise = scn.noise()
+    Q, R = np.asarray(noise.Q), np.asarray(noise.R)
+    keys = jr.split(jr.key(0), runs)
+    total, epochs = 0.0, 0
+    for i in range(runs):
+        d = js.simulate(jr.split(keys[i])[0], scn).measurements
+        c, z, v = np.asarray(d.controls), np.asarray(d.z), np.asarray(d.valid)
+        t0 = time.perf_counter()
+        ref.run_ekf_slam(c, scn.params["dt"], scn.params["wheelbase"], Q, z, v, R)
+        total += time.perf_counter() - t0
+        epochs += c.shape[0]
+    return epochs / total
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--data", default=str(HERE.parent.parent / "shared" / "data" / "bailey_webmap"))
+    p.add_argument("--runs", type=int, nargs="+", default=[1, 100, 1000])
+    p.add_argument("--numpy-runs", type=int, default=3)
+    p.add_argument("--out", default="bench_out")
+    args = p.parse_args(argv)
+    scn = js.data.load_webmap(args.data, loops=1)
+    ekf = js.EKFSLAM.from_scenario(scn, association="nn")
+    print(f"device: {jax.devices()[0].device_kind}, cores: {os.cpu_count()}, float64")
+    np_rate = numpy_rate(scn, args.numpy_runs)
+    print(f"numpy per-run loop: {np_rate:,.0f} run-epochs/s ({args.numpy_runs} runs timed)")
+    rows = []
+    print(f"{'runs':>6} {'compile s':>10} {'run s':>8} {'jaxslam run-epochs/s':>22} {'x numpy':>8}")
+    for runs in args.runs:
+        res = js.montecarlo(ekf, scn.noise(), scn, runs=runs, key=jr.key(0))
+        rate = runs * res.epochs / res.run_seconds
+        rows.append(
+            dict(
+                runs=runs,
+                compile_seconds=res.compile_seconds,
+                run_seconds=res.run_seconds,
+                jaxslam_run_epochs_per_second=rate,
+                numpy_run_epochs_per_second=np_rate,
+                ratio=rate / np_rate,
+            )
+        )
+        print(
+            f"{runs:>6} {res.compile_seconds:>10.2f} {res.run_seconds:>8.2f} {rate:>22,.0f} {rate / np_rate:>8.1f}"
+        )
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "bench_montecarlo.json"), "w") as f:
+        json.dump({"epochs": scn.num_epochs, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,121 @@
+"""The command line as a user runs it: outputs exist, are complete and agree with the API."""
+
+import json
+
+import jax.random as jr
+import numpy as np
+import pytest
+
+import jaxslam as js
+from jaxslam.cli import main
+
+SUMMARY_KEYS = {
+    "jaxslam_version",
+    "scenario",
+    "runs",
+    "epochs",
+    "compile_seconds",
+    "run_seconds",
+    "run_epochs_per_second",
+    "anees_pose",
+    "nees_band",
+    "fraction_inside_band",
+    "rmse_position",
+    "rmse_heading",
+    "rmse_landmarks",
+    "ate",
+    "nis_mean",
+    "failed_runs",
+}
+
+
+def test_montecarlo_writes_summary_results_and_figures(tmp_path, webmap_dir):
+    out = tmp_path / "mc"
+    rc = main(
+        [
+            "montecarlo",
+            "--runs",
+            "6",
+            "--loops",
+            "1",
+            "--association",
+            "known",
+            "--quiet",
+            "--landmarks",
+            str(webmap_dir / "landmarks.csv"),
+            "--waypoints",
+            str(webmap_dir / "waypoints.csv"),
+            "--chunk-size",
+            "4",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(s)
+    assert s["runs"] == 6 and s["failed_runs"] == 0
+    assert s["scenario"]["loops"] == 1 and len(s["scenario"]["landmarks"]) == 35
+    np.testing.assert_allclose(s["nees_band"], js.metrics.nees_band(6, 3))
+    assert 1.5 < s["nis_mean"] < 2.5  # 2-dof NIS of a (nearly) consistent filter
+    r = np.load(out / "results.npz")
+    assert r["anees_pose"].shape == (s["epochs"],) and r["times"].shape == (s["epochs"],)
+    assert np.isclose(np.nanmean(r["anees_pose"]), s["anees_pose"])
+    for png in ("nees.png", "map.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The chunked study equals the same runs done in one chunk (chunking does not change results).
+    scn = js.data.load_webmap(webmap_dir, loops=1)
+    res = js.montecarlo(
+        js.EKFSLAM.from_scenario(scn, association="known"),
+        scn.noise(),
+        scn,
+        runs=6,
+        key=jr.key(0),
+        chunk_size=6,
+    )
+    np.testing.assert_allclose(res.anees_pose, r["anees_pose"], rtol=1e-10)
+
+
+def test_simulate_then_filter_roundtrip(tmp_path):
+    sim, est = tmp_path / "sim.npz", tmp_path / "est.npz"
+    assert main(["simulate", "--seed", "3", "--out", str(sim)]) == 0
+    assert main(["filter", "--data", str(sim), "--association", "known", "--out", str(est)]) == 0
+    e, d = np.load(est), np.load(sim)
+    scn = js.scenarios.loop()
+    data = js.simulate(jr.key(3), scn)
+    np.testing.assert_array_equal(d["z"], data.measurements.z)
+    tr = js.run_filter(
+        js.EKFSLAM.from_scenario(scn, association="known"), scn.noise(), data.measurements
+    )
+    np.testing.assert_allclose(e["pose"], tr.pose, atol=1e-12)
+    assert e["map_active"].sum() == 35 or e["map_active"].sum() > 25
+
+
+def test_filter_reports_bad_data_with_its_location(tmp_path):
+    sim = tmp_path / "sim.npz"
+    main(["simulate", "--out", str(sim)])
+    d = dict(np.load(sim))
+    d["controls"][7, 1, 0] = np.nan
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **d)
+    with pytest.raises(SystemExit, match="`controls` has NaN/inf at epoch 7"):
+        main(["filter", "--data", str(bad), "--out", str(tmp_path / "e.npz")])
+    d = dict(np.load(sim))
+    del d["z"]
+    np.savez(bad, **d)
+    with pytest.raises(SystemExit, match="missing array `z`"):
+        main(["filter", "--data", str(bad)])
+
+
+def test_unknown_option_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["montecarlo", "--runz", "3"])
+    assert e.value.code == 2
+    assert "unrecognized arguments: --runz" in capsys.readouterr().err
+
+
+def test_bad_config_is_reported_with_line(tmp_path, capsys):
+    j = tmp_path / "c.json"
+    j.write_text('{"loops": 1,\n "max_range": -3}')
+    assert main(["simulate", "--config", str(j), "--out", str(tmp_path / "s.npz")]) == 2
+    assert "max_range` must be > 0" in capsys.readouterr().err
