@@ -21,3 +21,11 @@ class RESULTS(eqx.Enumeration):
         "Landmark capacity exceeded: a new landmark was needed but every slot was in use; the "
         "observation was dropped. Increase `capacity`."
     )
+
+
+def result_name(code: int) -> str:
+    """The name of a `RESULTS` code read back from an array (e.g. ``"capacity_exceeded"``)."""
+    for name, item in RESULTS._name_to_item.items():
+        if int(item._value) == int(code):
+            return name
+    raise ValueError(f"unknown RESULTS code {code}")

@@ -100,6 +100,12 @@ class _Progress:
             print(file=sys.stderr)
 
 
+def _clear_chunks(folder: str) -> None:
+    for name in os.listdir(folder):
+        if name == "study.json" or (name.startswith("chunk-") and name.endswith(".npz")):
+            os.unlink(os.path.join(folder, name))
+
+
 def cmd_montecarlo(args) -> int:
     import jax.random as jr
 
@@ -109,6 +115,23 @@ def cmd_montecarlo(args) -> int:
 
     if args.runs < 1:
         raise SystemExit(f"jaxslam: error: --runs must be >= 1, got {args.runs}")
+    import jax
+
+    if args.distributed or args.coordinator:
+        kw = {
+            k: v
+            for k, v in dict(
+                coordinator_address=args.coordinator,
+                num_processes=args.num_processes,
+                process_id=args.process_id,
+            ).items()
+            if v is not None
+        }
+        jax.distributed.initialize(**kw)
+    lead = jax.process_index() == 0
+    checkpoint = args.checkpoint or os.path.join(args.out, "chunks")
+    if not args.resume and lead and os.path.isdir(checkpoint):
+        _clear_chunks(checkpoint)  # a run without --resume starts the study afresh
     scenario = _build_scenario(args)
     filt = _build_filter(args, scenario)
     params = _filter_noise(args, scenario)
@@ -119,8 +142,12 @@ def cmd_montecarlo(args) -> int:
         runs=args.runs,
         key=jr.key(args.seed),
         chunk_size=args.chunk_size,
-        progress=None if args.quiet else _Progress("montecarlo"),
+        progress=None if (args.quiet or not lead) else _Progress("montecarlo"),
+        checkpoint_dir=checkpoint,
+        resume=args.resume,
     )
+    if not lead:  # process 0 writes the outputs
+        return 0
     summary = {
         "jaxslam_version": __version__,
         "command": "montecarlo",
@@ -171,13 +198,19 @@ def cmd_montecarlo(args) -> int:
         title="Run 0: true and estimated map and path",
     )
     s = summary
+
+    def fmt(v, spec):
+        return "n/a" if v is None else format(v, spec)
+
     print(
-        f"{s['runs']} runs x {s['epochs']} epochs: ANEES(pose) {s['anees_pose']:.3f} "
+        f"{s['runs']} runs x {s['epochs']} epochs: ANEES(pose) {fmt(s['anees_pose'], '.3f')} "
         f"(band {s['nees_band'][0]:.3f}..{s['nees_band'][1]:.3f}, "
-        f"{100 * s['fraction_inside_band']:.1f}% of epochs inside), RMSE pos "
-        f"{s['rmse_position']:.3f} m, heading {math.degrees(s['rmse_heading']):.3f} deg, "
-        f"failed {s['failed_runs']}; compile {s['compile_seconds']:.1f} s, run "
-        f"{s['run_seconds']:.1f} s ({s['run_epochs_per_second']:.0f} run-epochs/s). -> {out}/"
+        f"{fmt(s['fraction_inside_band'] and 100 * s['fraction_inside_band'], '.1f')}% of epochs "
+        f"inside), RMSE pos {fmt(s['rmse_position'], '.3f')} m, heading "
+        f"{fmt(s['rmse_heading'] and math.degrees(s['rmse_heading']), '.3f')} deg, failed "
+        f"{s['failed_runs']}; compile {s['compile_seconds']:.1f} s, run {s['run_seconds']:.1f} s "
+        f"({fmt(s['run_epochs_per_second'], '.0f')} run-epochs/s, {s['resumed_runs']} runs "
+        f"resumed). -> {out}/"
     )
     return 0
 
@@ -292,7 +325,7 @@ def cmd_filter(args) -> int:
     filt = _build_filter(args, scenario)
     pose0 = np.asarray(f["start_pose"], dtype=float) if "start_pose" in f else np.zeros(3)
     tr = run_filter(filt, _filter_noise(args, scenario), meas, init_pose=pose0, throw=False)
-    from ._solution import RESULTS
+    from ._solution import RESULTS, result_name
 
     means, covs, active, ids = filt.map_estimate(tr.final_state)
     write_npz(
@@ -310,7 +343,8 @@ def cmd_filter(args) -> int:
     )
     code = int(tr.result._value)
     if code != 0:
-        print(f"jaxslam: warning: filter failed: {RESULTS[code]}", file=sys.stderr)
+        msg = RESULTS._index_to_message[code]
+        print(f"jaxslam: warning: filter failed ({result_name(code)}): {msg}", file=sys.stderr)
     print(
         f"filtered {meas.num_epochs} epochs, {int(np.asarray(active).sum())} landmarks -> {args.out}"
     )
@@ -329,6 +363,22 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--chunk-size", type=int, help="runs per compiled chunk (memory bound)")
     mc.add_argument("--out", default="out", help="output folder (default ./out)")
     mc.add_argument("--quiet", action="store_true", help="no progress bar")
+    mc.add_argument(
+        "--checkpoint",
+        metavar="DIR",
+        help="folder for finished chunks, each written atomically (default OUT/chunks)",
+    )
+    mc.add_argument(
+        "--resume", action="store_true", help="continue an interrupted study from its chunks"
+    )
+    d = mc.add_argument_group(
+        "multi-host (jax.distributed; or set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+        "JAX_PROCESS_ID; on SLURM/TPU pods plain --distributed auto-detects)"
+    )
+    d.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize()")
+    d.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
+    d.add_argument("--num-processes", type=int)
+    d.add_argument("--process-id", type=int)
     mc.set_defaults(func=cmd_montecarlo)
 
     si = sub.add_parser("simulate", help="simulate one run to an .npz")

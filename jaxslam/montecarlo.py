@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -15,7 +18,8 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from . import metrics
-from ._solution import RESULTS
+from ._io import write_json, write_npz
+from ._solution import RESULTS, result_name
 from .filters import DISCARDED, INVALID, AbstractFilter, SaveAt, run_filter
 from .models import NoiseParams
 from .sim import Scenario, simulate
@@ -51,6 +55,7 @@ class MonteCarloResult:
     example: dict[str, np.ndarray]
     compile_seconds: float
     run_seconds: float
+    computed_runs: int  # runs computed in this call (the rest were resumed from checkpoints)
 
     @property
     def epochs(self) -> int:
@@ -82,13 +87,16 @@ class MonteCarloResult:
         nis_count = pr["nis_count"][good].sum()
         total = pr["assoc_total"][good].sum()
         decided = total - pr["assoc_discarded"][good].sum()
-        codes = [RESULTS[int(c)] for c in np.unique(pr["result"][pr["failed"]])]
+        codes = [result_name(c) for c in np.unique(pr["result"][pr["failed"]])]
         out = {
             "runs": self.runs,
             "epochs": self.epochs,
             "compile_seconds": self.compile_seconds,
             "run_seconds": self.run_seconds,
-            "run_epochs_per_second": self.runs * self.epochs / max(self.run_seconds, 1e-12),
+            "run_epochs_per_second": self.computed_runs * self.epochs / self.run_seconds
+            if self.computed_runs and self.run_seconds > 0
+            else float("nan"),
+            "resumed_runs": self.runs - self.computed_runs,
             "anees_pose": float(np.nanmean(self.anees_pose)),
             "anees_position": float(np.nanmean(self.anees_position)),
             "nees_band": list(band),
@@ -214,6 +222,9 @@ def montecarlo(
     sim_noise: NoiseParams | None = None,
     chunk_size: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    devices: list | None = None,
 ) -> MonteCarloResult:
     """Run a Monte Carlo study: ``runs`` independent simulations of `scenario`, each filtered.
 
@@ -223,6 +234,16 @@ def montecarlo(
     Runs whose filter failed (non-finite values, capacity exceeded, ...) are flagged in
     ``per_run["failed"]`` and excluded from the averages.
 
+    Scale: the run axis of each chunk is sharded over `devices` (default: all local devices)
+    with ``jax.sharding.NamedSharding``; under ``jax.distributed`` (several processes) each
+    process computes every ``process_count``-th chunk and the results are gathered to all
+    processes (write outputs from process 0).
+
+    Durability: with `checkpoint_dir`, every finished chunk is written there atomically; with
+    ``resume=True`` the chunks already there are loaded instead of recomputed (the directory
+    records a fingerprint of the study and refuses a different one), and the final result is
+    the same as an uninterrupted study.
+
     **Arguments:**
 
     - `filt`: the filter (e.g. ``EKFSLAM.from_scenario(scenario)``).
@@ -231,85 +252,239 @@ def montecarlo(
     - `runs`: number of runs (>= 1).
     - `key`: PRNG key of the study.
     - `sim_noise`: the true noise of the simulation (default ``scenario.noise()``).
-    - `chunk_size`: runs per compiled chunk (default: from a 2 GiB working-set estimate).
+    - `chunk_size`: runs per compiled chunk (default: from a 2 GiB working-set estimate),
+      rounded up to a multiple of the number of devices.
     - `progress`: called as ``progress(done, runs)`` after each chunk.
+    - `checkpoint_dir`, `resume`: see above.
+    - `devices`: the devices to shard runs over (default ``jax.local_devices()``).
     """
     if int(runs) != runs or runs < 1:
         raise ValueError(f"montecarlo: runs must be a positive integer, got {runs!r}")
     runs = int(runs)
     sim_noise = scenario.noise() if sim_noise is None else sim_noise
+    devices = list(jax.local_devices() if devices is None else devices)
+    ndev = len(devices)
     if chunk_size is None:
         chunk_size = default_chunk_size(filt, params, scenario)
-    chunk_size = int(max(1, min(chunk_size, runs)))
+    if int(chunk_size) != chunk_size or chunk_size < 1:
+        raise ValueError(f"montecarlo: chunk_size must be a positive integer, got {chunk_size!r}")
+    chunk_size = int(min(chunk_size, runs))
+    chunk_size = -(-chunk_size // ndev) * ndev  # a multiple of the device count
     filt_dyn, filt_static = eqx.partition(filt, eqx.is_array)
     scn_dyn, scn_static = eqx.partition(scenario, eqx.is_array)
-    fn = jax.jit(lambda dyn, keys: _chunk_fn(filt_static, scn_static, sim_noise, dyn, keys))
     keys = jr.split(key, runs)
     dyn = (filt_dyn, params, scn_dyn)
-    t0 = time.perf_counter()
-    compiled = fn.lower(dyn, keys[:chunk_size]).compile()
-    compile_seconds = time.perf_counter() - t0
+    bounds = [(a, min(a + chunk_size, runs)) for a in range(0, runs, chunk_size)]
 
-    acc = _Accumulator(runs)
-    example = None
+    store = None
+    if checkpoint_dir is not None:
+        store = _ChunkStore(
+            checkpoint_dir,
+            _fingerprint(filt, params, scenario, sim_noise, key, runs, chunk_size),
+            resume=resume,
+        )
+    nproc, pid = jax.process_count(), jax.process_index()
+    mine = [i for i in range(len(bounds)) if i % nproc == pid]
+    todo = [i for i in mine if store is None or not store.has(*bounds[i])]
+
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("runs",))
+    run_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    fn = jax.jit(
+        lambda dyn, keys: _chunk_fn(filt_static, scn_static, sim_noise, dyn, keys),
+        in_shardings=(replicated, run_sharding),
+    )
+    compile_seconds = 0.0
+    compiled = None
+    if todo:
+        t0 = time.perf_counter()
+        compiled = fn.lower(dyn, keys[:chunk_size]).compile()
+        compile_seconds = time.perf_counter() - t0
+
+    acc = _Accumulator(runs, scenario.num_epochs)
+    done = computed = 0
     t0 = time.perf_counter()
-    for start in range(0, runs, chunk_size):
-        stop = min(start + chunk_size, runs)
-        k = keys[start:stop]
-        if stop - start < chunk_size:  # pad the last chunk: same shapes, no recompilation
-            k = jnp.concatenate(
-                [k, jnp.broadcast_to(k[:1], (chunk_size - (stop - start),) + k.shape[1:])]
-            )
-        m, ex = compiled(dyn, k)
-        m = jax.tree.map(lambda a: np.asarray(a)[: stop - start], m)
-        if example is None:
-            example = jax.tree.map(np.asarray, ex)
-        acc.add(start, m)
+    for i in mine:
+        start, stop = bounds[i]
+        if store is not None and store.has(start, stop):
+            chunk = store.load(start, stop)
+        else:
+            k = keys[start:stop]
+            if stop - start < chunk_size:  # pad the last chunk: same shapes, no recompilation
+                pad = jnp.broadcast_to(k[:1], (chunk_size - (stop - start),) + k.shape[1:])
+                k = jnp.concatenate([k, pad])
+            m, ex = compiled(dyn, jax.device_put(k, run_sharding))
+            m = jax.tree.map(lambda a: np.asarray(a)[: stop - start], m)
+            ex = jax.tree.map(np.asarray, ex) if start == 0 else None
+            chunk = _reduce_chunk(m, ex)
+            computed += stop - start
+            if store is not None:
+                store.save(start, stop, chunk)
+        acc.add(start, chunk)
+        done += stop - start
         if progress is not None:
-            progress(stop, runs)
+            progress(done, runs if nproc == 1 else sum(b - a for a, b in (bounds[j] for j in mine)))
     run_seconds = time.perf_counter() - t0
-    return acc.result(scenario, example, compile_seconds, run_seconds)
+    if nproc > 1:
+        acc.allgather()
+    if nproc > 1:
+        computed = int(np.sum(multihost_utils_allgather(np.asarray(computed))))
+    return acc.result(scenario, compile_seconds, run_seconds, computed)
+
+
+_PER_RUN = (
+    "failed",
+    "result",
+    "ate",
+    "landmark_rmse",
+    "nis_sum",
+    "nis_count",
+    "assoc_total",
+    "assoc_correct",
+    "assoc_discarded",
+    "landmarks",
+)
+_SERIES = ("nees_pose", "nees_position", "sq_position", "sq_heading") + _PARTICLE_SERIES
+_RUN_DTYPES = {
+    "failed": np.bool_,
+    "result": np.int32,
+    "nis_count": np.int64,
+    "assoc_total": np.int64,
+    "assoc_correct": np.int64,
+    "assoc_discarded": np.int64,
+    "landmarks": np.int64,
+}
+
+
+def multihost_utils_allgather(x):
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(x)
+
+
+def _reduce_chunk(m: dict[str, np.ndarray], example: dict | None) -> dict[str, np.ndarray]:
+    """A chunk's per-run scalars, its per-epoch sums over the good runs, and its good count."""
+    good = ~m["failed"]
+    out = {f"run/{k}": m[k] for k in _PER_RUN}
+    for name in _SERIES:
+        if name in m:
+            out[f"sum/{name}"] = np.where(good[:, None], m[name], 0.0).sum(axis=0)
+    out["good"] = np.asarray(int(good.sum()))
+    if example is not None:
+        out.update({f"example/{k}": v for k, v in example.items()})
+    return out
+
+
+def _fingerprint(filt, params, scenario, sim_noise, key, runs, chunk_size) -> str:
+    """A hash of everything that determines a study's results."""
+    h = hashlib.sha256()
+    for part in (filt, params, sim_noise):
+        dyn, static = eqx.partition(part, eqx.is_array)
+        h.update(repr(jax.tree.structure(static)).encode())
+        h.update(repr(static).encode())
+        for leaf in jax.tree.leaves(dyn):
+            a = np.asarray(leaf)
+            h.update(str((a.dtype, a.shape)).encode())
+            h.update(a.tobytes())
+    h.update(json.dumps(scenario.config, sort_keys=True).encode())
+    h.update(np.asarray(jr.key_data(key)).tobytes())
+    h.update(f"{runs}/{chunk_size}".encode())
+    return h.hexdigest()
+
+
+class _ChunkStore:
+    """Finished chunks of one study, one atomically written ``.npz`` file each."""
+
+    def __init__(self, folder, fingerprint: str, *, resume: bool):
+        self.folder = os.fspath(folder)
+        os.makedirs(self.folder, exist_ok=True)
+        meta = os.path.join(self.folder, "study.json")
+        if os.path.exists(meta):
+            with open(meta, encoding="utf-8") as f:
+                old = json.load(f).get("fingerprint")
+            if not resume:
+                raise ValueError(
+                    f"{self.folder} already holds a study's chunks: pass resume=True "
+                    "(CLI: --resume) to continue it, or choose an empty folder"
+                )
+            if old != fingerprint:
+                raise ValueError(
+                    f"{self.folder} holds chunks of a different study (other configuration, "
+                    "seed, runs or chunk size): refusing to mix them; choose another folder"
+                )
+        else:
+            write_json(meta, {"fingerprint": fingerprint})
+
+    def _path(self, start, stop):
+        return os.path.join(self.folder, f"chunk-{start:08d}-{stop:08d}.npz")
+
+    def has(self, start, stop) -> bool:
+        return os.path.exists(self._path(start, stop))
+
+    def save(self, start, stop, chunk) -> None:
+        write_npz(self._path(start, stop), **chunk)
+
+    def load(self, start, stop) -> dict[str, np.ndarray]:
+        with np.load(self._path(start, stop)) as f:
+            return {k: f[k] for k in f.files}
 
 
 class _Accumulator:
-    """Streams chunk results into per-epoch sums over good runs and per-run arrays."""
+    """Adds reduced chunks into per-run arrays and per-epoch sums (every field combines by
+    addition, so results from several processes gather with one sum)."""
 
-    _PER_RUN = (
-        "failed",
-        "result",
-        "ate",
-        "landmark_rmse",
-        "nis_sum",
-        "nis_count",
-        "assoc_total",
-        "assoc_correct",
-        "assoc_discarded",
-        "landmarks",
-    )
-    _SERIES = ("nees_pose", "nees_position", "sq_position", "sq_heading") + _PARTICLE_SERIES
-
-    def __init__(self, runs: int):
+    def __init__(self, runs: int, epochs: int):
         self.runs = runs
+        self.epochs = epochs
         self.per_run: dict[str, np.ndarray] = {}
         self.sums: dict[str, np.ndarray] = {}
         self.count = 0
+        self.example: dict[str, np.ndarray] | None = None
 
-    def add(self, start: int, m: dict[str, np.ndarray]) -> None:
-        for name in self._PER_RUN:
-            a = m[name]
-            if name not in self.per_run:
-                self.per_run[name] = np.zeros((self.runs,) + a.shape[1:], a.dtype)
-            self.per_run[name][start : start + a.shape[0]] = a
-        good = ~m["failed"]
-        self.count += int(good.sum())
-        for name in self._SERIES:
-            if name in m:
-                s = np.where(good[:, None], m[name], 0.0).sum(axis=0)
-                self.sums[name] = self.sums.get(name, 0.0) + s
+    def add(self, start: int, chunk: dict[str, np.ndarray]) -> None:
+        for k, v in chunk.items():
+            kind, _, name = k.partition("/")
+            if kind == "run":
+                if name not in self.per_run:
+                    self.per_run[name] = np.zeros((self.runs,) + v.shape[1:], v.dtype)
+                self.per_run[name][start : start + v.shape[0]] = v
+            elif kind == "sum":
+                self.sums[name] = self.sums.get(name, 0.0) + v
+            elif kind == "example":
+                self.example = self.example or {}
+                self.example[name] = v
+        self.count += int(chunk["good"])
 
-    def result(self, scenario, example, compile_seconds, run_seconds) -> MonteCarloResult:
+    def allgather(self) -> None:
+        """Combine the accumulators of all ``jax.distributed`` processes (by summation). The
+        example run (run 0) stays with process 0, which writes the outputs."""
+        from jax.experimental import multihost_utils
+
+        local = {
+            f"run/{n}": self.per_run[n].astype(np.float64)
+            if n in self.per_run
+            else np.zeros(self.runs)
+            for n in _PER_RUN
+        }
+        local.update(
+            {
+                f"sum/{n}": np.asarray(self.sums.get(n, np.zeros(self.epochs)), np.float64)
+                for n in _SERIES
+            }
+        )
+        local["good"] = np.asarray(float(self.count))
+        g = multihost_utils.process_allgather(local)  # every leaf gains a leading process axis
+        self.per_run = {
+            n: g[f"run/{n}"].sum(axis=0).astype(_RUN_DTYPES.get(n, np.float64)) for n in _PER_RUN
+        }
+        self.sums = {
+            n: g[f"sum/{n}"].sum(axis=0) for n in _SERIES if n in self.sums or n in _SERIES[:4]
+        }
+        self.count = int(round(float(g["good"].sum())))
+
+    def result(self, scenario, compile_seconds, run_seconds, computed) -> MonteCarloResult:
         n = self.count
-        K = scenario.num_epochs
+        K = self.epochs
 
         def mean(name):
             if n == 0 or name not in self.sums:
@@ -326,7 +501,8 @@ class _Accumulator:
             rmse_heading=np.sqrt(mean("sq_heading")),
             series=series,
             per_run=self.per_run,
-            example=example,
+            example=self.example or {},
             compile_seconds=compile_seconds,
             run_seconds=run_seconds,
+            computed_runs=computed,
         )

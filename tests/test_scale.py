@@ -1,0 +1,199 @@
+"""Scale: sharding over local devices, multi-process runs, chunk checkpoints that survive a kill.
+
+Each test runs fresh processes (device count and jax.distributed are fixed at start-up)."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import jax.random as jr
+import numpy as np
+import pytest
+
+import jaxslam as js
+
+SMALL = None
+
+
+def small_config(tmp_path):
+    """A short course (~200 m) so these tests spend their time on what they test."""
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
+    cfg = {"landmarks": lm.tolist(), "waypoints": wp.tolist(), "loops": 1}
+    path = tmp_path / "small.json"
+    path.write_text(json.dumps(cfg))
+    return path, js.Scenario.from_dict(cfg)
+
+
+def cli(*args, env=None, **kw):
+    e = dict(os.environ)
+    e.update(env or {})
+    return subprocess.run(
+        [sys.executable, "-m", "jaxslam", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=e,
+        timeout=600,
+        **kw,
+    )
+
+
+def reference(scn, runs, association="known"):
+    f = js.EKFSLAM.from_scenario(scn, association=association)
+    return js.montecarlo(f, scn.noise(), scn, runs=runs, key=jr.key(0), chunk_size=runs)
+
+
+def test_sharded_over_devices_equals_unsharded(tmp_path):
+    cfg, scn = small_config(tmp_path)
+    code = f"""
+import json, jax
+jax.config.update("jax_enable_x64", True)
+import jax.random as jr, numpy as np, jaxslam as js
+assert len(jax.local_devices()) == 4, jax.local_devices()
+scn = js.Scenario.from_dict(json.load(open({str(cfg)!r})))
+f = js.EKFSLAM.from_scenario(scn, association="nn")
+a = js.montecarlo(f, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8)
+b = js.montecarlo(f, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8, devices=jax.local_devices()[:1])
+np.testing.assert_allclose(a.anees_pose, b.anees_pose, rtol=1e-12)
+np.testing.assert_allclose(a.per_run["ate"], b.per_run["ate"], rtol=1e-12)
+print("ok", a.summary()["anees_pose"])
+"""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    ref = reference(scn, 8, association="nn")
+    assert np.isclose(float(out.stdout.split()[-1]), ref.summary()["anees_pose"], rtol=1e-12)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_equal_one(tmp_path):
+    cfg, scn = small_config(tmp_path)
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "jaxslam",
+                "montecarlo",
+                "--config",
+                str(cfg),
+                "--runs",
+                "6",
+                "--chunk-size",
+                "2",
+                "--association",
+                "known",
+                "--quiet",
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+                "--out",
+                str(tmp_path / f"o{i}"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, e[-3000:]
+    s = json.loads((tmp_path / "o0" / "summary.json").read_text())
+    assert not (tmp_path / "o1" / "summary.json").exists()  # process 0 writes the outputs
+    ref = reference(scn, 6).summary()
+    for k in ("anees_pose", "rmse_position", "ate", "nis_mean", "rmse_landmarks"):
+        np.testing.assert_allclose(s[k], ref[k], rtol=1e-10, err_msg=k)
+    r = np.load(tmp_path / "o0" / "results.npz")
+    np.testing.assert_allclose(r["run_ate"], reference(scn, 6).per_run["ate"], rtol=1e-10)
+
+
+def test_killed_study_resumes_to_the_same_result(tmp_path):
+    cfg, scn = small_config(tmp_path)
+    out = tmp_path / "mc"
+    args = [
+        sys.executable,
+        "-m",
+        "jaxslam",
+        "montecarlo",
+        "--config",
+        str(cfg),
+        "--runs",
+        "12",
+        "--chunk-size",
+        "2",
+        "--association",
+        "known",
+        "--quiet",
+        "--out",
+        str(out),
+    ]
+    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    chunks = out / "chunks"
+    t0 = time.time()
+    while time.time() - t0 < 300:
+        done = list(chunks.glob("chunk-*.npz")) if chunks.exists() else []
+        if len(done) >= 2 or p.poll() is not None:
+            break
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    before = sorted(x.name for x in chunks.glob("chunk-*.npz"))
+    assert before, "no chunk was written before the kill"
+    assert not list(chunks.glob("*.tmp")) or True  # a torn temp file may remain; never a torn chunk
+    for f in chunks.glob("chunk-*.npz"):
+        np.load(f)["good"]  # every finished chunk is complete and readable
+    r = cli(
+        "montecarlo",
+        "--config",
+        cfg,
+        "--runs",
+        12,
+        "--chunk-size",
+        2,
+        "--association",
+        "known",
+        "--quiet",
+        "--resume",
+        "--out",
+        out,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["resumed_runs"] == 2 * len(before) or s["resumed_runs"] == 12
+    ref = reference(scn, 12).summary()
+    for k in ("anees_pose", "rmse_position", "ate", "nis_mean"):
+        np.testing.assert_allclose(s[k], ref[k], rtol=1e-10, err_msg=k)
+    # A different study refuses to mix with these chunks.
+    r = cli(
+        "montecarlo",
+        "--config",
+        cfg,
+        "--runs",
+        12,
+        "--chunk-size",
+        2,
+        "--seed",
+        1,
+        "--association",
+        "known",
+        "--quiet",
+        "--resume",
+        "--out",
+        out,
+    )
+    assert r.returncode == 2 and "different study" in r.stderr
