@@ -100,6 +100,18 @@ class _Progress:
             print(file=sys.stderr)
 
 
+def _env_int(name: str) -> int | None:
+    v = os.environ.get(name)
+    if v is None:
+        return None
+    try:
+        return int(v)
+    except ValueError:
+        raise SystemExit(
+            f"jaxslam: error: environment variable {name}={v!r} is not an integer"
+        ) from None
+
+
 def _clear_chunks(folder: str) -> None:
     for name in os.listdir(folder):
         if name == "study.json" or (name.startswith("chunk-") and name.endswith(".npz")):
@@ -118,12 +130,17 @@ def cmd_montecarlo(args) -> int:
     import jax
 
     if args.distributed or args.coordinator:
+        env = os.environ
         kw = {
             k: v
             for k, v in dict(
-                coordinator_address=args.coordinator,
-                num_processes=args.num_processes,
-                process_id=args.process_id,
+                coordinator_address=args.coordinator or env.get("JAX_COORDINATOR_ADDRESS"),
+                num_processes=args.num_processes
+                if args.num_processes is not None
+                else _env_int("JAX_NUM_PROCESSES"),
+                process_id=args.process_id
+                if args.process_id is not None
+                else _env_int("JAX_PROCESS_ID"),
             ).items()
             if v is not None
         }
