@@ -94,7 +94,33 @@ def pose_error(truth: Float[Array, "*K 3"], estimate: Float[Array, "*K 3"]) -> A
 
 
 def nees(error: Float[Array, "*K d"], cov: Float[Array, "*K d d"]) -> Array:
-    """Normalised estimation error squared ``e^T P^-1 e`` (NaN where ``P`` is not PD)."""
+    """Normalised estimation error squared ``e^T P^-1 e`` (NaN where ``P`` is not positive
+    definite). Closed form for ``d <= 3`` (no batched LAPACK calls over runs x epochs)."""
+    d = error.shape[-1]
+    if d == 2:
+        a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+        det = a * c - b * b
+        e0, e1 = error[..., 0], error[..., 1]
+        q = (c * e0 * e0 - 2 * b * e0 * e1 + a * e1 * e1) / det
+        return jnp.where((a > 0) & (det > 0), q, jnp.nan)
+    if d == 3:
+        P = cov
+        # adjugate (P is symmetric), and Sylvester's criterion for positive definiteness
+        c00 = P[..., 1, 1] * P[..., 2, 2] - P[..., 1, 2] ** 2
+        c01 = P[..., 0, 2] * P[..., 1, 2] - P[..., 0, 1] * P[..., 2, 2]
+        c02 = P[..., 0, 1] * P[..., 1, 2] - P[..., 0, 2] * P[..., 1, 1]
+        c11 = P[..., 0, 0] * P[..., 2, 2] - P[..., 0, 2] ** 2
+        c12 = P[..., 0, 1] * P[..., 0, 2] - P[..., 0, 0] * P[..., 1, 2]
+        c22 = P[..., 0, 0] * P[..., 1, 1] - P[..., 0, 1] ** 2
+        det = P[..., 0, 0] * c00 + P[..., 0, 1] * c01 + P[..., 0, 2] * c02
+        e0, e1, e2 = error[..., 0], error[..., 1], error[..., 2]
+        q = (
+            c00 * e0 * e0
+            + c11 * e1 * e1
+            + c22 * e2 * e2
+            + 2 * (c01 * e0 * e1 + c02 * e0 * e2 + c12 * e1 * e2)
+        ) / det
+        return jnp.where((P[..., 0, 0] > 0) & (c22 > 0) & (det > 0), q, jnp.nan)
     L = jnp.linalg.cholesky(cov)
     w = jax.scipy.linalg.solve_triangular(L, error[..., None], lower=True)[..., 0]
     return jnp.sum(w * w, axis=-1)

@@ -209,3 +209,16 @@ print("ok", tr.pose.dtype)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "ok float32" in out.stdout
+
+
+@pytest.mark.parametrize("d", [2, 3, 4])
+def test_nees_closed_forms_equal_a_linear_solve(d):
+    rng = np.random.default_rng(d)
+    A = rng.normal(size=(50, d, d))
+    P = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(d)
+    e = rng.normal(size=(50, d))
+    expect = np.einsum("ki,ki->k", e, np.linalg.solve(P, e[..., None])[..., 0])
+    np.testing.assert_allclose(js.metrics.nees(jnp.asarray(e), jnp.asarray(P)), expect, rtol=1e-10)
+    bad = P.copy()
+    bad[0] = -np.eye(d)  # not positive definite: NaN, never a silent number
+    assert np.isnan(np.asarray(js.metrics.nees(jnp.asarray(e), jnp.asarray(bad)))[0])

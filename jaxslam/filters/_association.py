@@ -19,14 +19,21 @@ def individual_compatibility(
     """NIS ``nu^T S^-1 nu`` and normalised distance ``NIS + ln det S`` of every observation
     against every landmark slot."""
     nu = jax.vmap(lambda zm: sensor.residual(zm, zhat))(z)  # (M, N, 2)
-    L = jnp.linalg.cholesky(S)
-    w = jax.vmap(
-        lambda nm: jax.vmap(lambda Lj, v: jax.scipy.linalg.solve_triangular(Lj, v, lower=True))(
-            L, nm
-        )
-    )(nu)
-    nis = jnp.sum(w * w, axis=-1)
-    logdet = 2 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+    if S.shape[-1] == 2:  # closed form: no batched LAPACK calls for M x N tiny matrices
+        a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+        det = a * c - b * b
+        n0, n1 = nu[..., 0], nu[..., 1]
+        nis = (c * n0 * n0 - 2 * b * n0 * n1 + a * n1 * n1) / det
+        logdet = jnp.log(det)
+    else:
+        L = jnp.linalg.cholesky(S)
+        w = jax.vmap(
+            lambda nm: jax.vmap(lambda Lj, v: jax.scipy.linalg.solve_triangular(Lj, v, lower=True))(
+                L, nm
+            )
+        )(nu)
+        nis = jnp.sum(w * w, axis=-1)
+        logdet = 2 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
     return nis, nis + logdet[None, :]
 
 
