@@ -2,6 +2,7 @@
 jaxslam against a plain-numpy per-run loop of the same filter, side by side in one process.
 
     python experiments/bench_montecarlo.py [--data ../shared/data/bailey_webmap] [--runs 1 100 1000]
+        [--fastslam --particles 100 1000 --fastslam-runs 1 100]
 
 Prints run-epochs per second for both and their ratio, and the compile time; writes
 ``bench_montecarlo.json`` next to the given ``--out``. The numpy loop is timed on a few runs
@@ -47,15 +48,76 @@ def numpy_rate(scn, runs: int) -> float:
     return epochs / total
 
 
+def numpy_fastslam_rate(scn, particles: int, epochs: int) -> float:
+    """Particle-epochs per second of the plain numpy per-particle FastSLAM 1.0 loop."""
+    noise = scn.noise()
+    d = js.simulate(jr.key(0), scn).measurements
+    sl = slice(0, epochs)
+    t0 = time.perf_counter()
+    ref.run_fastslam1(
+        np.asarray(d.controls)[sl],
+        scn.params["dt"],
+        scn.params["wheelbase"],
+        np.asarray(noise.Q),
+        np.asarray(d.z)[sl],
+        np.asarray(d.valid)[sl],
+        np.asarray(d.ids)[sl],
+        np.asarray(noise.R),
+        particles,
+        np.random.default_rng(0),
+    )
+    return particles * epochs / (time.perf_counter() - t0)
+
+
+def fastslam_rows(scn, particles_list, runs_list, numpy_epochs):
+    rows = []
+    print(
+        f"\n{'filter':>10} {'particles':>9} {'runs':>5} {'compile s':>9} {'particle-epochs/s':>18} {'numpy':>12} {'x numpy':>8}"
+    )
+    for particles in particles_list:
+        np_rate = numpy_fastslam_rate(scn, particles, numpy_epochs)
+        for version in (1, 2):
+            f = js.FastSLAM.from_scenario(
+                scn, num_particles=particles, version=version, association="known"
+            )
+            for runs in runs_list:
+                res = js.montecarlo(f, scn.noise(), scn, runs=runs, key=jr.key(0))
+                rate = particles * runs * res.epochs / res.run_seconds
+                rows.append(
+                    dict(
+                        filter=f"fastslam{version}",
+                        particles=particles,
+                        runs=runs,
+                        compile_seconds=res.compile_seconds,
+                        run_seconds=res.run_seconds,
+                        particle_epochs_per_second=rate,
+                        numpy_fastslam1_particle_epochs_per_second=np_rate,
+                        ratio=rate / np_rate,
+                    )
+                )
+                print(
+                    f"{'fastslam' + str(version):>10} {particles:>9} {runs:>5} {res.compile_seconds:>9.1f} {rate:>18,.0f} {np_rate:>12,.0f} {rate / np_rate:>8.1f}"
+                )
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--data", default=str(HERE.parent.parent / "shared" / "data" / "bailey_webmap"))
     p.add_argument("--runs", type=int, nargs="+", default=[1, 100, 1000])
     p.add_argument("--numpy-runs", type=int, default=3)
     p.add_argument("--out", default="bench_out")
+    p.add_argument(
+        "--fastslam", action="store_true", help="also FastSLAM 1.0/2.0 vs numpy FastSLAM 1.0"
+    )
+    p.add_argument("--particles", type=int, nargs="+", default=[100, 1000])
+    p.add_argument("--fastslam-runs", type=int, nargs="+", default=[1, 100])
+    p.add_argument(
+        "--numpy-epochs", type=int, default=40, help="epochs timed for the numpy FastSLAM loop"
+    )
     args = p.parse_args(argv)
     scn = js.data.load_webmap(args.data, loops=1)
-    ekf = js.EKFSLAM.from_scenario(scn, association="nn")
+    ekf = js.EKFSLAM.from_scenario(scn, association="nn", capacity=scn.num_landmarks + 5)
     print(f"device: {jax.devices()[0].device_kind}, cores: {os.cpu_count()}, float64")
     np_rate = numpy_rate(scn, args.numpy_runs)
     print(f"numpy per-run loop: {np_rate:,.0f} run-epochs/s ({args.numpy_runs} runs timed)")
@@ -77,9 +139,12 @@ def main(argv=None):
         print(
             f"{runs:>6} {res.compile_seconds:>10.2f} {res.run_seconds:>8.2f} {rate:>22,.0f} {rate / np_rate:>8.1f}"
         )
+    fs_rows = []
+    if args.fastslam:
+        fs_rows = fastslam_rows(scn, args.particles, args.fastslam_runs, args.numpy_epochs)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "bench_montecarlo.json"), "w") as f:
-        json.dump({"epochs": scn.num_epochs, "rows": rows}, f, indent=2)
+        json.dump({"epochs": scn.num_epochs, "ekf": rows, "fastslam": fs_rows}, f, indent=2)
 
 
 if __name__ == "__main__":

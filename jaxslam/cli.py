@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 
+FILTERS = ["ekf", "fastslam1", "fastslam2"]
+
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario (default: the embedded loop)")
@@ -21,7 +23,25 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
 
 def _filter_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("filter")
-    g.add_argument("--filter", default="ekf", choices=["ekf"], help="the SLAM filter (default ekf)")
+    g.add_argument(
+        "--filter",
+        default="ekf",
+        choices=FILTERS,
+        help="the SLAM filter (default ekf)",
+    )
+    g.add_argument("--particles", type=int, default=100, help="FastSLAM particles (default 100)")
+    g.add_argument(
+        "--resample",
+        default="systematic",
+        choices=["systematic", "stratified", "multinomial", "residual"],
+        help="FastSLAM resampling scheme",
+    )
+    g.add_argument(
+        "--resample-threshold",
+        type=float,
+        default=0.75,
+        help="resample when N_eff < threshold x particles (default 0.75)",
+    )
     g.add_argument("--association", default="nn", choices=["known", "nn"])
     g.add_argument("--update", default="batch", choices=["batch", "sequential"])
     g.add_argument("--capacity", type=int, help="landmark slots (default: number of landmarks)")
@@ -59,14 +79,26 @@ def _build_scenario(args):
 
 
 def _build_filter(args, scenario):
-    from .filters import EKFSLAM
+    from .filters import EKFSLAM, FastSLAM
 
-    return EKFSLAM.from_scenario(
+    if args.filter == "ekf":
+        return EKFSLAM.from_scenario(
+            scenario,
+            capacity=args.capacity,
+            association=args.association,
+            update_mode=args.update,
+            heading_sensor=args.heading_sensor,
+        )
+    if args.heading_sensor:
+        raise SystemExit("jaxslam: error: --heading-sensor is only implemented for --filter ekf")
+    return FastSLAM.from_scenario(
         scenario,
         capacity=args.capacity,
+        num_particles=args.particles,
+        version=1 if args.filter == "fastslam1" else 2,
         association=args.association,
-        update_mode=args.update,
-        heading_sensor=args.heading_sensor,
+        resample=args.resample,
+        resample_threshold=args.resample_threshold,
     )
 
 
@@ -169,6 +201,15 @@ def cmd_montecarlo(args) -> int:
         "jaxslam_version": __version__,
         "command": "montecarlo",
         "filter": args.filter,
+        **(
+            {
+                "particles": args.particles,
+                "resample": args.resample,
+                "resample_threshold": args.resample_threshold,
+            }
+            if args.filter != "ekf"
+            else {}
+        ),
         "association": args.association,
         "update": args.update,
         "heading_sensor": args.heading_sensor,
@@ -341,7 +382,12 @@ def cmd_filter(args) -> int:
     args.capacity = cap
     filt = _build_filter(args, scenario)
     pose0 = np.asarray(f["start_pose"], dtype=float) if "start_pose" in f else np.zeros(3)
-    tr = run_filter(filt, _filter_noise(args, scenario), meas, init_pose=pose0, throw=False)
+    import jax.random as jr
+
+    key = jr.key(args.seed) if filt.needs_key else None
+    tr = run_filter(
+        filt, _filter_noise(args, scenario), meas, init_pose=pose0, key=key, throw=False
+    )
     from ._solution import RESULTS, result_name
 
     means, covs, active, ids = filt.map_estimate(tr.final_state)
@@ -405,10 +451,11 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--out", default="sim.npz")
     si.set_defaults(func=cmd_simulate)
 
-    fi = sub.add_parser("filter", help="run EKF-SLAM over measurements in an .npz")
+    fi = sub.add_parser("filter", help="run a SLAM filter over measurements in an .npz")
     _scenario_args(fi)
     _filter_args(fi)
     fi.add_argument("--data", required=True, help="measurements .npz (see README)")
+    fi.add_argument("--seed", type=int, default=0, help="PRNG seed of particle filters")
     fi.add_argument("--out", default="est.npz")
     fi.set_defaults(func=cmd_filter)
     return p

@@ -119,3 +119,37 @@ def test_bad_config_is_reported_with_line(tmp_path, capsys):
     j.write_text('{"loops": 1,\n "max_range": -3}')
     assert main(["simulate", "--config", str(j), "--out", str(tmp_path / "s.npz")]) == 2
     assert "max_range` must be > 0" in capsys.readouterr().err
+
+
+def test_montecarlo_fastslam_reports_particle_statistics(tmp_path):
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
+    cfg = tmp_path / "small.json"
+    cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
+    out = tmp_path / "fs"
+    rc = main(
+        [
+            "montecarlo",
+            "--filter",
+            "fastslam2",
+            "--particles",
+            "20",
+            "--resample",
+            "stratified",
+            "--association",
+            "known",
+            "--runs",
+            "2",
+            "--config",
+            str(cfg),
+            "--quiet",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["filter"] == "fastslam2" and s["particles"] == 20 and s["resample"] == "stratified"
+    assert 1.0 <= s["mean_neff"] <= 20.0
+    assert 0.0 <= s["resample_fraction"] <= 1.0
+    assert 1.0 <= s["distinct_ancestors_final"] <= 20.0
+    assert s["failed_runs"] == 0

@@ -336,3 +336,12 @@ def test_heading_sensor_reduces_heading_error(webmap):
     b = js.run_filter(hs, webmap.noise(), m)
     assert float(b.pose_cov[-1, 2, 2]) < 1e-3 * float(a.pose_cov[-1, 2, 2])
     assert float(jnp.sqrt(b.pose_cov[-1, 2, 2])) < np.deg2rad(0.02)
+
+
+def test_known_ids_beyond_capacity_are_reported(webmap):
+    data = js.simulate(jr.key(0), webmap)
+    m = jax.tree.map(lambda a: a[:200], data.measurements)
+    ekf = js.EKFSLAM.from_scenario(webmap, association="known", capacity=10)
+    tr = js.run_filter(ekf, webmap.noise(), m, throw=False)
+    assert int(np.sum(np.asarray(m.ids) >= 10)) > 0
+    assert tr.result == js.RESULTS.capacity_exceeded

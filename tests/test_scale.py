@@ -16,9 +16,6 @@ import pytest
 
 import jaxslam as js
 
-SMALL = None
-
-
 def small_config(tmp_path):
     """A short course (~200 m) so these tests spend their time on what they test."""
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
@@ -76,6 +73,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
     cfg, scn = small_config(tmp_path)
     port = _free_port()
@@ -122,6 +120,7 @@ def test_two_processes_equal_one(tmp_path):
     np.testing.assert_allclose(r["run_ate"], reference(scn, 6).per_run["ate"], rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_killed_study_resumes_to_the_same_result(tmp_path):
     cfg, scn = small_config(tmp_path)
     out = tmp_path / "mc"
@@ -142,7 +141,7 @@ def test_killed_study_resumes_to_the_same_result(tmp_path):
         "--out",
         str(out),
     ]
-    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     chunks = out / "chunks"
     t0 = time.time()
     while time.time() - t0 < 300:
@@ -154,7 +153,6 @@ def test_killed_study_resumes_to_the_same_result(tmp_path):
     p.wait()
     before = sorted(x.name for x in chunks.glob("chunk-*.npz"))
     assert before, "no chunk was written before the kill"
-    assert not list(chunks.glob("*.tmp")) or True  # a torn temp file may remain; never a torn chunk
     for f in chunks.glob("chunk-*.npz"):
         np.load(f)["good"]  # every finished chunk is complete and readable
     r = cli(

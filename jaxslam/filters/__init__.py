@@ -1,5 +1,6 @@
 """SLAM filters and the driver that runs them."""
 
+from . import _resampling as resampling  # noqa: F401 (public submodule)
 from ._association import (
     DISCARDED as DISCARDED,
     DROPPED as DROPPED,
@@ -12,3 +13,8 @@ from ._association import (
 from ._base import AbstractFilter as AbstractFilter
 from ._driver import SaveAt as SaveAt, Trace as Trace, run_filter as run_filter
 from ._ekf import EKFSLAM as EKFSLAM, EKFInfo as EKFInfo, EKFState as EKFState
+from ._fastslam import (
+    FastSLAM as FastSLAM,
+    FastSLAMInfo as FastSLAMInfo,
+    FastSLAMState as FastSLAMState,
+)

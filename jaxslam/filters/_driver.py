@@ -90,6 +90,7 @@ def run_filter(
     key: PRNGKeyArray | None = None,
     saveat: SaveAt = SaveAt(),
     throw: bool = True,
+    checkpoint_every: int | None = None,
 ) -> Trace:
     """Run a filter over a sequence of measurement epochs with one ``lax.scan``.
 
@@ -105,10 +106,25 @@ def run_filter(
     - `throw`: raise on failure (non-finite values, invalid data, capacity exceeded). Under
       ``vmap`` one failed run would raise for all, so Monte Carlo studies pass ``throw=False``
       and read `Trace.result` per run.
+    - `checkpoint_every`: rematerialisation for reverse-mode differentiation. ``None`` (default):
+      one scan, and reverse mode stores every epoch's residuals (``O(K n^2)`` for ``n``-dim
+      states). An integer ``c``: the epochs are scanned in segments of ``c``, each under
+      `jax.checkpoint`, so the reverse pass stores only the state at segment boundaries plus one
+      segment's residuals (``O((K / c + c) n^2)``, least at ``c ~ sqrt(K)``) at the price of one
+      more forward pass. A remainder ``K mod c`` is a shorter last segment (static, no padding;
+      it is a second copy of the scan body, so a ``c`` that divides ``K`` compiles faster, see
+      `jaxslam.tuning.default_checkpoint`). The forward result is identical.
 
     **Returns:** a `Trace`.
     """
     check_measurements(filt, data)
+    if checkpoint_every is not None and (
+        int(checkpoint_every) != checkpoint_every or checkpoint_every < 1
+    ):
+        raise ValueError(
+            f"run_filter: checkpoint_every must be a positive integer or None, got "
+            f"{checkpoint_every!r}"
+        )
     dtype = data.controls.dtype
     pose0 = jnp.zeros(3, dtype) if init_pose is None else jnp.asarray(init_pose, dtype)
     cov0 = jnp.zeros((3, 3), dtype) if init_cov is None else jnp.asarray(init_cov, dtype)
@@ -138,7 +154,7 @@ def run_filter(
             out["extra"] = saveat.fn(filt, state, info)
         return state, out
 
-    final, out = jax.lax.scan(body, state0, (data, keys))
+    final, out = _scan(body, state0, (data, keys), K, checkpoint_every)
     result = filt.result(final)
     if throw:
         final = result.error_if(final, result != RESULTS.successful)
@@ -152,3 +168,22 @@ def run_filter(
         final_state=final,
         result=result,
     )
+
+
+def _scan(body, init, xs, length: int, checkpoint_every: int | None):
+    """``lax.scan(body, init, xs)``, optionally in rematerialised segments of `checkpoint_every`
+    epochs (a scan over segments whose body is a `jax.checkpoint`-ed inner scan; a remainder is
+    one more, shorter, checkpointed segment)."""
+    if checkpoint_every is None or checkpoint_every >= length:
+        return jax.lax.scan(body, init, xs)
+    c = int(checkpoint_every)
+    nseg, rem = divmod(length, c)
+    segment = jax.checkpoint(lambda carry, seg: jax.lax.scan(body, carry, seg), prevent_cse=False)
+    head = jax.tree.map(lambda a: a[: nseg * c].reshape((nseg, c) + a.shape[1:]), xs)
+    carry, out = jax.lax.scan(segment, init, head)
+    out = jax.tree.map(lambda a: a.reshape((nseg * c,) + a.shape[2:]), out)
+    if rem:
+        tail = jax.tree.map(lambda a: a[nseg * c :], xs)
+        carry, out_tail = segment(carry, tail)
+        out = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, out_tail)
+    return carry, out

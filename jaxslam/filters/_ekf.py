@@ -54,13 +54,19 @@ class EKFInfo(eqx.Module):
       `DISCARDED` (-2, ambiguous), `INVALID` (-3, empty slot), `DROPPED` (-4, no capacity);
     - `expected` ``(M,)``: the decision the true ids imply (the slot holding the observation's
       landmark, or `NEW`), for scoring data association;
-    - `loglik`: ``log N(nu; 0, S)`` of the epoch's joint update (the innovation likelihood).
+    - `loglik`: ``log N(nu; 0, S)`` of the epoch's joint update (the innovation likelihood);
+    - `whitened` ``(M, 2)``: the whitened innovations ``L^-1 nu`` (``S = L L^T``, rows in
+      observation-slot order), 0 where not updated: ``sum(whitened**2)`` is the epoch's joint
+      NIS and ``loglik = -sum(whitened**2)/2 - sum(log diag L) - n_updated log(2 pi)``. In batch
+      mode ``L`` is the joint factor, in sequential mode each observation's own (residuals for
+      least-squares tuning, see `jaxslam.tuning`).
     """
 
     nis: Float[Array, " M"]
     assoc: Int[Array, " M"]
     expected: Int[Array, " M"]
     loglik: Float[Array, ""]
+    whitened: Float[Array, "M 2"]
 
 
 class EKFSLAM(AbstractFilter):
@@ -71,6 +77,13 @@ class EKFSLAM(AbstractFilter):
     nearest neighbour with the reference gates), updates with all associated observations in one
     batch (default) or one at a time, then augments new landmarks with full correlations. The
     update is in Cholesky form (default) or Joseph form and keeps ``P`` symmetric.
+
+    Everything is differentiable (reverse and forward mode) w.r.t. the noise parameters, the
+    models' array fields and the data; degenerate branches (an unused landmark slot at the
+    vehicle's position, masked observation slots) are guarded so gradients stay finite. Data
+    association is discrete: nearest neighbour is decided on the forward pass (on
+    stop-gradient NIS values) and held fixed for the gradient, i.e. the gradient is that of the
+    filter with the association it actually chose.
     """
 
     motion: AbstractMotionModel
@@ -137,12 +150,16 @@ class EKFSLAM(AbstractFilter):
     @classmethod
     def from_scenario(cls, scenario: Scenario, capacity: int | None = None, **kwargs) -> EKFSLAM:
         """The filter the reference simulator runs on `scenario` (its vehicle, sensor and gates);
-        capacity defaults to the number of landmarks."""
+        capacity defaults to the number of landmarks (known association) or twice that (nearest
+        neighbour, which may map spurious landmarks)."""
         p = scenario.params
         kwargs.setdefault("gate_accept", p["gate_accept"])
         kwargs.setdefault("gate_new", p["gate_new"])
         kwargs.setdefault("heading_std", math.radians(p["sigma_heading_deg"]))
-        cap = scenario.num_landmarks if capacity is None else capacity
+        if capacity is None:  # nearest neighbour may map spurious landmarks: leave headroom
+            n = scenario.num_landmarks
+            capacity = n if kwargs.get("association", "nn") == "known" else 2 * n
+        cap = capacity
         return cls(scenario.motion_model(), scenario.sensor(), cap, **kwargs)
 
     # -- the triple ---------------------------------------------------------------------------
@@ -197,9 +214,14 @@ class EKFSLAM(AbstractFilter):
         zhat, Hv, Hf = self._predict_observations(state.mean)
         S = self._innovation_covariances(state.cov, Hv, Hf, R)
         nis_all, nd_all = individual_compatibility(self.sensor, z, zhat, S)
-        if self.association == "nn":
+        if self.association == "nn":  # discrete: chosen on the forward pass, fixed for gradients
             assoc = nearest_neighbour(
-                nis_all, nd_all, state.active, valid, self.gate_accept, self.gate_new
+                jax.lax.stop_gradient(nis_all),
+                jax.lax.stop_gradient(nd_all),
+                state.active,
+                valid,
+                self.gate_accept,
+                self.gate_new,
             )
         else:
             ids = meas.ids
@@ -215,24 +237,27 @@ class EKFSLAM(AbstractFilter):
 
         # 2. Update with the associated observations.
         if self.update_mode == "batch":
-            mean, cov, loglik = self._joint_update(state.mean, state.cov, jsafe, z, upd, R)
+            mean, cov, loglik, white = self._joint_update(state.mean, state.cov, jsafe, z, upd, R)
         else:
 
             def seq(carry, inp):
                 mean, cov, ll = carry
                 jm, zm, um = inp
-                mean, cov, l1 = self._joint_update(mean, cov, jm[None], zm[None], um[None], R)
-                return (mean, cov, ll + l1), None
+                mean, cov, l1, w1 = self._joint_update(mean, cov, jm[None], zm[None], um[None], R)
+                return (mean, cov, ll + l1), w1[0]
 
             zero = jnp.zeros((), state.mean.dtype)
-            (mean, cov, loglik), _ = jax.lax.scan(
+            (mean, cov, loglik), white = jax.lax.scan(
                 seq, (state.mean, state.cov, zero), (jsafe, z, upd)
             )
         state = eqx.tree_at(lambda s: (s.mean, s.cov), state, (mean, cov))
 
         # 3. Augment the new landmarks, in slot order.
+        # Known ids outside the capacity are dropped observations too: count them.
+        n_out = jnp.sum(assoc == DROPPED).astype(state.dropped.dtype)
+        state = eqx.tree_at(lambda s_: s_.dropped, state, state.dropped + n_out)
         state, assoc = self._augment(state, z, assoc, meas.ids, R)
-        info = EKFInfo(nis=nis, assoc=assoc, expected=expected, loglik=loglik)
+        info = EKFInfo(nis=nis, assoc=assoc, expected=expected, loglik=loglik, whitened=white)
         return state, info
 
     # -- read-outs ----------------------------------------------------------------------------
@@ -277,7 +302,8 @@ class EKFSLAM(AbstractFilter):
 
     def _joint_update(self, mean, cov, slots, z, upd, R):
         """One EKF update with ``k`` observations of the landmarks in ``slots`` where ``upd``,
-        linearised at ``mean``; rows with ``upd == False`` are exact no-ops.
+        linearised at ``mean``; rows with ``upd == False`` are exact no-ops. Returns the new
+        mean and covariance, ``log N(nu; 0, S)`` and the whitened innovations ``(k, 2)``.
 
         ``H`` is never formed: ``P H^T`` gathers the vehicle columns and each observed
         landmark's two columns (O(n k)); the covariance update is the rank-``2k`` downdate.
@@ -330,7 +356,7 @@ class EKFSLAM(AbstractFilter):
         cov = symmetrize(cov)
         num = jnp.sum(upd).astype(dtype)
         loglik = -0.5 * (v @ v + 2 * jnp.sum(jnp.log(jnp.diagonal(L))) + 2 * num * _LOG_2PI)
-        return mean, cov, loglik
+        return mean, cov, loglik, v.reshape(k, 2)
 
     def _update_heading(self, state, heading):
         P = state.cov

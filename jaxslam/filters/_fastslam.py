@@ -1,0 +1,656 @@
+"""FastSLAM 1.0 and 2.0 (SLAM_REFERENCE §3): a Rao-Blackwellised particle filter with a fixed
+number of particles, a fixed landmark capacity and static shapes."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+from jaxtyping import Array, Bool, Float, Int
+
+from .._misc import symmetrize, wrap_angle
+from .._solution import RESULTS
+from ..models import AbstractMotionModel, RangeBearing
+from ..sim import Scenario
+from ._association import (
+    DROPPED,
+    INVALID,
+    NEW,
+    expected_association,
+    individual_compatibility,
+    nearest_neighbour,
+)
+from ._base import AbstractFilter
+from ._resampling import RESAMPLERS, effective_sample_size, normalise_log_weights
+
+_LOG_2PI = math.log(2 * math.pi)
+
+
+class FastSLAMState(eqx.Module):
+    """FastSLAM state of ``P`` particles with ``N`` landmark slots each.
+
+    - `poses` ``(P, 3)``: each particle's pose ``(x, y, phi)``;
+    - `pose_covs` ``(P, 3, 3)``: FastSLAM 2.0's predicted pose covariance, accumulated by
+      `FastSLAM.predict` since the last update (zero after every update; unused by 1.0);
+    - `log_weights` ``(P,)``: normalised log-weights (``logsumexp = 0``);
+    - `means` ``(P, N, 2)``, `covs` ``(P, N, 2, 2)``: each particle's landmark EKFs; slot ``j``
+      of particle ``i`` holds a landmark where ``active[i, j]``;
+    - `slot_id` ``(P, N)``: the true id of the observation that created each slot (``-1`` when
+      unknown), as `EKFState.slot_id`;
+    - `origin` ``(P,)``: the initial particle each particle descends from (updated at every
+      resampling; the number of distinct values is the number of surviving initial lineages);
+    - `dropped`: observations that needed a new landmark but found no free slot (the largest
+      count over the particles, summed over epochs); `bad_data`: invalid measurements seen.
+    """
+
+    poses: Float[Array, "P 3"]
+    pose_covs: Float[Array, "P 3 3"]
+    log_weights: Float[Array, " P"]
+    means: Float[Array, "P N 2"]
+    covs: Float[Array, "P N 2 2"]
+    active: Bool[Array, "P N"]
+    slot_id: Int[Array, "P N"]
+    origin: Int[Array, " P"]
+    dropped: Int[Array, ""]
+    bad_data: Bool[Array, ""]
+
+
+class FastSLAMInfo(eqx.Module):
+    """Per-epoch output of `FastSLAM.update`.
+
+    `nis`, `assoc` and `expected` are those of the highest-weight particle after the update (the
+    particle whose map `FastSLAM.map_estimate` returns), with the semantics of `EKFInfo`:
+
+    - `nis` ``(M,)``: ``nu^T S^-1 nu`` of each updated observation against the particle's
+      predicted observation (FastSLAM 1.0: ``S = H_f P_f H_f^T + R`` at the particle's pose;
+      2.0: ``S = H_v P_pred H_v^T + H_f P_f H_f^T + R`` at its predicted pose), 0 elsewhere;
+    - `assoc` ``(M,)``: the landmark slot updated by each observation, or `NEW`, `DISCARDED`,
+      `INVALID`, `DROPPED`;
+    - `expected` ``(M,)``: the decision the true ids imply;
+    - `loglik`: ``log sum_i W_i w_i``, the log of the (previous-weight) mean incremental weight,
+      i.e. the particle estimate of ``log p(z_k | z_{0:k-1})``;
+    - `neff`: the effective sample size ``1 / sum w^2`` after reweighting, before resampling;
+    - `resampled`: whether the particles were resampled (``neff < resample_threshold * P``);
+    - `distinct_ancestors`: the number of distinct initial particles the current particles
+      descend from (after resampling).
+    """
+
+    nis: Float[Array, " M"]
+    assoc: Int[Array, " M"]
+    expected: Int[Array, " M"]
+    loglik: Float[Array, ""]
+    neff: Float[Array, ""]
+    resampled: Bool[Array, ""]
+    distinct_ancestors: Int[Array, ""]
+
+
+class FastSLAM(AbstractFilter):
+    """FastSLAM 1.0 or 2.0 with ``P`` particles and ``N`` landmark slots per particle (static
+    shapes for ``jit``/``vmap``; the particles are ``jax.vmap``-ed, so a Monte Carlo study can
+    ``vmap`` the whole filter over runs).
+
+    Weights are kept in log space. Each update associates per particle (known ids or nearest
+    neighbour with the reference gates: every particle has its own hypothesis), draws the
+    particle's pose from the proposal (1.0: the motion model, sampled in `predict`; 2.0: the
+    locally optimal proposal conditioned on the re-observed landmarks), reweights, updates the
+    re-observed landmarks' 2x2 EKFs (Joseph form), initialises new landmarks from the inverse
+    observation and resamples when ``N_eff < resample_threshold * P``.
+    """
+
+    motion: AbstractMotionModel
+    sensor: RangeBearing
+    capacity: int = eqx.field(static=True)
+    num_particles: int = eqx.field(static=True)
+    version: int = eqx.field(static=True)
+    association: Literal["nn", "known"] = eqx.field(static=True)
+    resample: Literal["systematic", "stratified", "multinomial", "residual"] = eqx.field(
+        static=True
+    )
+    resample_threshold: float = eqx.field(static=True)
+    gate_accept: float = eqx.field(static=True)
+    gate_new: float = eqx.field(static=True)
+
+    def __init__(
+        self,
+        motion: AbstractMotionModel,
+        sensor: RangeBearing,
+        capacity: int,
+        *,
+        num_particles: int = 100,
+        version: Literal[1, 2] = 2,
+        association: Literal["nn", "known"] = "nn",
+        resample: Literal["systematic", "stratified", "multinomial", "residual"] = "systematic",
+        resample_threshold: float = 0.75,
+        gate_accept: float = 4.0,
+        gate_new: float = 25.0,
+    ):
+        """**Arguments:**
+
+        - `motion`: the vehicle model (e.g. `jaxslam.Bicycle`).
+        - `sensor`: the observation model (`jaxslam.RangeBearing`).
+        - `capacity`: the number of landmark slots ``N`` of each particle (static).
+        - `num_particles`: the number of particles ``P`` (static; the reference uses 100).
+        - `version`: ``1`` (FastSLAM 1.0: the motion model is the proposal; each particle
+          samples its own control noise ``N(0, Q)`` at every step, times
+          ``motion.noise_scale(dt)`` where the motion model has one) or ``2`` (FastSLAM 2.0: the
+          locally optimal proposal, with the pose covariance predicted through
+          ``motion.jacobians``).
+        - `association`: ``"known"`` (the measurements' true ids; slot = id, so ids must be
+          ``< capacity``, others are dropped and reported as `capacity_exceeded`) or ``"nn"``
+          (nearest neighbour, individual compatibility, per particle).
+        - `resample`: ``"systematic"``, ``"stratified"``, ``"multinomial"`` or ``"residual"``.
+        - `resample_threshold`: resample when ``N_eff < resample_threshold * P``; in ``(0, 1]``
+          (the reference: 0.75).
+        - `gate_accept`, `gate_new`: NIS gates as in `EKFSLAM`.
+        """
+        if isinstance(capacity, bool) or not _is_int(capacity) or capacity < 1:
+            raise ValueError(f"FastSLAM: capacity must be a positive integer, got {capacity!r}")
+        if isinstance(num_particles, bool) or not _is_int(num_particles) or num_particles < 1:
+            raise ValueError(
+                f"FastSLAM: num_particles must be a positive integer, got {num_particles!r}"
+            )
+        if isinstance(version, bool) or version not in (1, 2):
+            raise ValueError(f"FastSLAM: version must be 1 or 2, got {version!r}")
+        _check_choice("association", association, ("nn", "known"))
+        _check_choice("resample", resample, tuple(RESAMPLERS))
+        try:
+            threshold = float(resample_threshold)
+        except (TypeError, ValueError):
+            threshold = math.nan
+        if not 0.0 < threshold <= 1.0:
+            raise ValueError(
+                "FastSLAM: resample_threshold must be in (0, 1] (resample when "
+                f"N_eff < threshold * num_particles), got {resample_threshold!r}"
+            )
+        if not 0 <= gate_accept <= gate_new:
+            raise ValueError(
+                f"FastSLAM: need 0 <= gate_accept <= gate_new, got {gate_accept}, {gate_new}"
+            )
+        self.motion = motion
+        self.sensor = sensor
+        self.capacity = int(capacity)
+        self.num_particles = int(num_particles)
+        self.version = int(version)
+        self.association = association
+        self.resample = resample
+        self.resample_threshold = threshold
+        self.gate_accept = float(gate_accept)
+        self.gate_new = float(gate_new)
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, capacity: int | None = None, **kwargs) -> FastSLAM:
+        """The filter the reference simulator runs on `scenario` (its vehicle, sensor and gates);
+        capacity defaults to the number of landmarks (known association) or twice that
+        (nearest neighbour). Other keywords go to `FastSLAM`."""
+        p = scenario.params
+        kwargs.setdefault("gate_accept", p["gate_accept"])
+        kwargs.setdefault("gate_new", p["gate_new"])
+        if capacity is None:  # nearest neighbour may map spurious landmarks: leave headroom
+            n = scenario.num_landmarks
+            capacity = n if kwargs.get("association", "nn") == "known" else 2 * n
+        cap = capacity
+        return cls(scenario.motion_model(), scenario.sensor(), cap, **kwargs)
+
+    @property
+    def needs_key(self) -> bool:
+        return True
+
+    # -- the triple ---------------------------------------------------------------------------
+    def init(self, params, pose, pose_cov, *, key=None):
+        """All particles start from ``N(pose, pose_cov)`` (exactly at `pose` without a key),
+        with equal weights and empty maps."""
+        P, N = self.num_particles, self.capacity
+        pose = jnp.asarray(pose)
+        dtype = pose.dtype if jnp.issubdtype(pose.dtype, jnp.floating) else _default_float()
+        pose = pose.astype(dtype)
+        pose_cov = jnp.asarray(pose_cov, dtype)
+        poses = jnp.broadcast_to(pose, (P, 3))
+        if key is not None:
+            L = _chol_jittered(pose_cov, _jitter(pose_cov))
+            L = jnp.where(jnp.all(pose_cov == 0), 0.0, L)  # a known start stays exact
+            eps = jr.normal(key, (P, 3), dtype)
+            poses = poses + eps @ L.T
+            poses = poses.at[:, 2].set(wrap_angle(poses[:, 2]))
+        return FastSLAMState(
+            poses=poses,
+            pose_covs=jnp.zeros((P, 3, 3), dtype),
+            log_weights=jnp.full((P,), -math.log(P), dtype),
+            means=jnp.zeros((P, N, 2), dtype),
+            covs=jnp.zeros((P, N, 2, 2), dtype),
+            active=jnp.zeros((P, N), bool),
+            slot_id=jnp.full((P, N), -1, jnp.int32),
+            origin=jnp.arange(P, dtype=jnp.int32),
+            dropped=jnp.zeros((), jnp.int32),
+            bad_data=jnp.zeros((), bool),
+        )
+
+    def predict(self, state, params, controls, dt, *, key=None):
+        dtype = state.poses.dtype
+        Q = params.Q.astype(dtype)
+        controls = jnp.asarray(controls).astype(dtype)
+        dt = jnp.asarray(dt).astype(dtype)
+        motion = self.motion
+        bad = ~jnp.all(jnp.isfinite(controls)) | ~jnp.all(jnp.isfinite(dt)) | jnp.any(dt < 0)
+
+        if self.version == 1:
+            if key is None:
+                raise ValueError("FastSLAM 1.0 samples control noise in `predict`: pass `key=`")
+            LQ = _chol_jittered(Q, _jitter(Q))
+            noise = jr.normal(key, (self.num_particles,) + controls.shape, dtype) @ LQ.T
+            scale = getattr(motion, "noise_scale", None)  # e.g. `WhiteControlNoise`
+            if scale is not None:
+                noise = noise * jax.vmap(scale)(dt).astype(dtype)[None, :, None]
+
+            def move(pose, eps):
+                def step(x, inp):
+                    u, h = inp
+                    return motion(x, u, h).astype(dtype), None
+
+                x, _ = jax.lax.scan(step, pose, (controls + eps, dt))
+                return x
+
+            poses = jax.vmap(move)(state.poses, noise)
+            pose_covs = state.pose_covs
+        else:
+
+            def move(pose, Pv):
+                def step(carry, inp):
+                    x, Pv = carry
+                    u, h = inp
+                    Fx, Fu = motion.jacobians(x, u, h)
+                    Fx, Fu = Fx.astype(dtype), Fu.astype(dtype)
+                    Pv = Fx @ Pv @ Fx.T + Fu @ Q @ Fu.T
+                    return (motion(x, u, h).astype(dtype), Pv), None
+
+                (x, Pv), _ = jax.lax.scan(step, (pose, Pv), (controls, dt))
+                return x, symmetrize(Pv)
+
+            poses, pose_covs = jax.vmap(move)(state.poses, state.pose_covs)
+        return eqx.tree_at(
+            lambda s: (s.poses, s.pose_covs, s.bad_data),
+            state,
+            (poses, pose_covs, state.bad_data | bad),
+        )
+
+    def update(self, state, params, meas, *, key=None):
+        if key is None:
+            raise ValueError("FastSLAM.update samples and resamples: pass `key=`")
+        P = self.num_particles
+        dtype = state.poses.dtype
+        R = params.R.astype(dtype)
+        valid = meas.valid
+        zraw = jnp.asarray(meas.z).astype(dtype)
+        bad = jnp.any(valid[:, None] & ~jnp.isfinite(zraw)) | jnp.any(valid & (zraw[:, 0] < 0))
+        z = jnp.where(valid[:, None], zraw, 0.0)
+        ids = meas.ids.astype(jnp.int32)
+        k_prop, k_res = jr.split(key)
+
+        per_particle = jax.vmap(
+            self._particle_update, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None, None)
+        )
+        (poses, means, covs, active, slot_id, log_incr, nis, assoc, n_drop) = per_particle(
+            jr.normal(k_prop, (P, 3), dtype),
+            state.poses,
+            state.pose_covs,
+            state.means,
+            state.covs,
+            state.active,
+            state.slot_id,
+            z,
+            valid,
+            ids,
+            R,
+        )
+
+        # Reweight (log space).
+        lw_prev = state.log_weights
+        lw = lw_prev + log_incr
+        lse = jax.nn.logsumexp(lw)
+        loglik = lse - jax.nn.logsumexp(lw_prev)
+        lw = lw - lse
+        neff = effective_sample_size(lw)
+        best = jnp.argmax(lw).astype(jnp.int32)
+        info_nis, info_assoc = nis[best], assoc[best]
+        info_expected = expected_association(state.active[best], state.slot_id[best], ids, valid)
+
+        # Resample with static shapes: the identity selection when N_eff is large enough.
+        do = neff < self.resample_threshold * P
+        anc = _best_first(RESAMPLERS[self.resample](k_res, lw), best)
+        anc = jnp.where(do, anc, jnp.arange(P, dtype=jnp.int32))
+        take = lambda a: a[anc]
+        poses, means, covs, active, slot_id = jax.tree.map(
+            take, (poses, means, covs, active, slot_id)
+        )
+        origin = state.origin[anc]
+        lw = jnp.where(do, jnp.full_like(lw, -math.log(P)), lw[anc])
+        distinct = jnp.sum(jnp.zeros(P, jnp.int32).at[origin].add(1) > 0).astype(jnp.int32)
+
+        new_state = FastSLAMState(
+            poses=poses,
+            pose_covs=jnp.zeros_like(state.pose_covs),
+            log_weights=lw,
+            means=means,
+            covs=covs,
+            active=active,
+            slot_id=slot_id,
+            origin=origin,
+            dropped=state.dropped + jnp.max(n_drop).astype(jnp.int32),
+            bad_data=state.bad_data | bad,
+        )
+        info = FastSLAMInfo(
+            nis=info_nis,
+            assoc=info_assoc,
+            expected=info_expected,
+            loglik=loglik,
+            neff=neff,
+            resampled=do,
+            distinct_ancestors=distinct,
+        )
+        return new_state, info
+
+    # -- read-outs ----------------------------------------------------------------------------
+    def pose_estimate(self, state):
+        """The weighted particle mean (circular mean of the heading) and the weighted covariance
+        (heading differences wrapped)."""
+        w = jnp.exp(normalise_log_weights(state.log_weights))
+        p = state.poses
+        xy = w @ p[:, :2]
+        phi = jnp.arctan2(w @ jnp.sin(p[:, 2]), w @ jnp.cos(p[:, 2]))
+        mean = jnp.concatenate([xy, phi[None]])
+        d = p - mean[None]
+        d = d.at[:, 2].set(_wrap_diff(d[:, 2]))
+        cov = jnp.einsum("p,pi,pj->ij", w, d, d)
+        return mean, symmetrize(cov)
+
+    def map_estimate(self, state):
+        """The map ``(means, covs, active, slot_id)`` of the highest-weight particle."""
+        b = jnp.argmax(state.log_weights)
+        return state.means[b], state.covs[b], state.active[b], state.slot_id[b]
+
+    def map_mixture(self, state) -> tuple[Array, Array, Array, Array]:
+        """The weighted mixture of the particles' landmark estimates, slot by slot: ``(means
+        (N, 2), covs (N, 2, 2), active (N,), slot_id (N,))``, where ``active`` marks slots active
+        in a particle of positive weight, the moments are over those particles only, and
+        ``slot_id`` is the highest-weight particle's. Meaningful with ``association="known"``
+        (slot ``j`` is landmark ``j`` in every particle); with nearest neighbour the particles'
+        slots need not correspond."""
+        w = jnp.exp(normalise_log_weights(state.log_weights))
+        wa = jnp.where(state.active, w[:, None], 0.0)  # (P, N)
+        mass = jnp.sum(wa, axis=0)
+        has = mass > 0
+        safe = jnp.where(has, mass, 1.0)
+        mean = jnp.einsum("pn,pnk->nk", wa, state.means) / safe[:, None]
+        d = state.means - mean[None]
+        spread = state.covs + d[..., :, None] * d[..., None, :]
+        cov = jnp.einsum("pn,pnij->nij", wa, spread) / safe[:, None, None]
+        mean = jnp.where(has[:, None], mean, 0.0)
+        cov = jnp.where(has[:, None, None], symmetrize(cov), 0.0)
+        b = jnp.argmax(state.log_weights)
+        return mean, cov, has, state.slot_id[b]
+
+    def result(self, state):
+        lw = state.log_weights
+        finite = (
+            jnp.all(jnp.isfinite(state.poses))
+            & jnp.all(jnp.isfinite(state.means))
+            & jnp.all(jnp.isfinite(state.covs))
+            & ~jnp.any(jnp.isnan(lw))
+            & jnp.isfinite(jnp.max(lw))
+        )
+        r = RESULTS.where(state.dropped > 0, RESULTS.capacity_exceeded, RESULTS.successful)
+        r = RESULTS.where(finite, r, RESULTS.nonfinite)
+        return RESULTS.where(state.bad_data, RESULTS.invalid_data, r)
+
+    # -- per-particle kernels -----------------------------------------------------------------
+    def _particle_update(self, eps, pose, pose_cov, means, covs, active, slot_id, z, valid, ids, R):
+        """One particle's measurement update: associate, draw the pose (FastSLAM 2.0, from the
+        standard normal draw `eps`), reweight, update and augment the map. Returns the new
+        particle, its log incremental weight, its per-observation ``nis``/``assoc`` and its
+        number of dropped observations."""
+        sensor = self.sensor
+        N = self.capacity
+
+        # 1. Associate at the particle's (predicted) pose.
+        def predicted(m, C):
+            Hv, Hf = sensor.jacobians(pose, m)
+            S = Hf @ C @ Hf.T + R
+            if self.version == 2:
+                S = S + Hv @ pose_cov @ Hv.T
+            return sensor(pose, m), symmetrize(S)
+
+        if self.association == "nn":
+            zhat, S = jax.vmap(predicted)(means, covs)
+            nis_all, nd_all = individual_compatibility(sensor, z, zhat, S)
+            assoc = nearest_neighbour(
+                nis_all, nd_all, active, valid, self.gate_accept, self.gate_new
+            )
+            n_bad_ids = jnp.zeros((), jnp.int32)
+            upd = assoc >= 0
+            jsafe = jnp.where(upd, assoc, 0)
+            nis = jnp.take_along_axis(nis_all, jsafe[:, None], axis=1)[:, 0]
+        else:  # slot = id: only the M observed slots are needed
+            in_range = (ids >= 0) & (ids < N)
+            j = jnp.clip(ids, 0, N - 1)
+            assoc = jnp.where(active[j], j, NEW)
+            assoc = jnp.where(valid & ~in_range, DROPPED, assoc)
+            assoc = jnp.where(valid, assoc, INVALID).astype(jnp.int32)
+            n_bad_ids = jnp.sum(valid & ~in_range).astype(jnp.int32)
+            upd = assoc >= 0
+            jsafe = jnp.where(upd, assoc, 0)
+            zhat, S = jax.vmap(predicted)(means[jsafe], covs[jsafe])
+            nu = jax.vmap(sensor.residual)(z, zhat)
+            Sinv, _ = jax.vmap(_inv2)(S)
+            nis = jnp.einsum("mi,mij,mj->m", nu, Sinv, nu)
+        nis = jnp.where(upd, nis, 0.0)
+
+        # 2. Draw the pose.
+        if self.version == 2:
+            pose, log_ratio = self._sample_proposal(
+                eps, pose, pose_cov, means, covs, z, jsafe, upd, R
+            )
+        else:
+            log_ratio = jnp.zeros((), pose.dtype)
+
+        # 3. Landmark updates (with the marginal likelihood) and new landmarks, in slot order.
+        means, covs, active, slot_id, loglik, assoc, n_dropped = self._map_update(
+            pose, means, covs, active, slot_id, z, assoc, ids, R
+        )
+        return (
+            pose,
+            means,
+            covs,
+            active,
+            slot_id,
+            loglik + log_ratio,
+            nis,
+            assoc,
+            n_dropped + n_bad_ids,
+        )
+
+    def _sample_proposal(self, eps, x_pred, P_pred, means, covs, z, slots, upd, R):
+        """FastSLAM 2.0: the locally optimal proposal of one particle, sampled as
+        ``mean + chol(P_v) eps``.
+
+        Sequentially over the re-observed landmarks (re-linearised at the refined mean),
+        ``P_v <- (H_v^T S_j^-1 H_v + P_v^-1)^-1`` and ``mean += P_v H_v^T S_j^-1 nu_j`` with
+        ``S_j = H_f P_f H_f^T + R``, written in the equivalent Kalman (Joseph) form so that a
+        singular ``P_pred`` needs no inverse. Returns the sample ``x_s ~ N(mean, P_v)`` and
+        ``log N(x_s; x_pred, P_pred) - log N(x_s; mean, P_v)``. The mean is carried as an offset
+        from ``x_pred``, so that the densities are evaluated on small differences.
+        """
+        sensor = self.sensor
+        dtype = x_pred.dtype
+        eye3 = jnp.eye(3, dtype=dtype)
+        P_pred = symmetrize(P_pred)
+
+        def step(carry, inp):
+            delta, Pv = carry
+            zm, j, u = inp
+            x = _add_pose(x_pred, delta)
+            m, C = means[j], covs[j]
+            Hv, Hf = sensor.jacobians(x, m)
+            nu = sensor.residual(zm, sensor(x, m))
+            Sj = symmetrize(Hf @ C @ Hf.T + R)
+            PHt = Pv @ Hv.T
+            K = PHt @ _inv2(Hv @ PHt + Sj)[0]
+            A = eye3 - K @ Hv
+            Pv_new = symmetrize(A @ Pv @ A.T + K @ Sj @ K.T)
+            delta_new = delta + K @ nu
+            return (jnp.where(u, delta_new, delta), jnp.where(u, Pv_new, Pv)), None
+
+        (delta, Pv), _ = jax.lax.scan(step, (jnp.zeros(3, dtype), P_pred), (z, slots, upd))
+        jitter = _jitter(P_pred)
+        L_prop = _chol_jittered(Pv, jitter)
+        L_prior = _chol_jittered(P_pred, jitter)
+        d_s = delta + L_prop @ eps
+        x_s = _add_pose(x_pred, d_s)
+        d_prior = d_s.at[2].set(_wrap_diff(d_s[2]))
+        d_prop = d_s - delta
+        d_prop = d_prop.at[2].set(_wrap_diff(d_prop[2]))
+        log_ratio = _mvn_logpdf(d_prior, L_prior) - _mvn_logpdf(d_prop, L_prop)
+        return x_s, log_ratio
+
+    def _map_update(self, pose, means, covs, active, slot_id, z, assoc, ids, R):
+        """Sequentially over the observations: the 2x2 EKF update of the associated landmark
+        (accumulating ``log N(nu; 0, H_f P_f H_f^T + R)``) or a new landmark in the next free
+        slot (``known``: slot = id). Returns the map, the log-likelihood, the reported
+        associations (augmented: `NEW`, no free slot: `DROPPED`) and the dropped count."""
+        sensor = self.sensor
+        N = self.capacity
+        known = self.association == "known"
+        dtype = pose.dtype
+
+        def one(carry, inp):
+            means, covs, active, slot_id, ll, n_drop = carry
+            zm, am, idm = inp
+            upd = am >= 0
+            new = am == NEW
+            j = jnp.where(upd, am, 0)
+            m_upd, C_upd, l = _landmark_update(sensor, pose, means[j], covs[j], zm, R)
+            s = jnp.where(idm < N, idm, N) if known else jnp.sum(active)
+            s = s.astype(jnp.int32)
+            fits = (s >= 0) & (s < N)
+            do_new = new & fits
+            s = jnp.clip(s, 0, N - 1)
+            _, Gz = sensor.inverse_jacobians(pose, zm)
+            m_new, C_new = sensor.inverse(pose, zm), symmetrize(Gz @ R @ Gz.T)
+            t = jnp.where(upd, j, s)
+            # A one-hot write mask (no scatter).
+            hit = (jnp.arange(N, dtype=jnp.int32) == t) & (upd | do_new)
+            m_t = jnp.where(upd, m_upd, m_new)
+            C_t = jnp.where(upd, C_upd, C_new)
+            means = jnp.where(hit[:, None], m_t, means)
+            covs = jnp.where(hit[:, None, None], C_t, covs)
+            active = active | (hit & do_new)
+            slot_id = jnp.where(hit & do_new, idm, slot_id)
+            ll = ll + jnp.where(upd, l, 0.0)
+            n_drop = n_drop + (new & ~fits).astype(jnp.int32)
+            out = jnp.where(new, jnp.where(fits, NEW, DROPPED), am).astype(jnp.int32)
+            return (means, covs, active, slot_id, ll, n_drop), out
+
+        carry = (means, covs, active, slot_id, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
+        (means, covs, active, slot_id, ll, n_drop), assoc = jax.lax.scan(
+            one, carry, (z, assoc, ids)
+        )
+        return means, covs, active, slot_id, ll, assoc, n_drop
+
+
+def _landmark_update(sensor, pose, m, C, z, R):
+    """The 2x2 EKF update of one landmark from a known pose (Joseph form) and the marginal
+    log-likelihood ``log N(nu; 0, S)``, ``S = H_f C H_f^T + R``."""
+    _, Hf = sensor.jacobians(pose, m)
+    nu = sensor.residual(z, sensor(pose, m))
+    PHt = C @ Hf.T
+    Sinv, logdet = _inv2(Hf @ PHt + R)
+    K = PHt @ Sinv
+    A = jnp.eye(2, dtype=C.dtype) - K @ Hf
+    C_new = symmetrize(A @ C @ A.T + K @ R @ K.T)
+    loglik = -0.5 * (nu @ Sinv @ nu) - 0.5 * logdet - _LOG_2PI
+    return m + K @ nu, C_new, loglik
+
+
+def _best_first(ancestors, best):
+    """Swap the first copy of particle ``best`` (if any) to position 0: particle order does not
+    matter, and after resampling (uniform weights, ``argmax = 0``) the highest-weight particle
+    then still descends from the previous best one."""
+    k = jnp.argmax(ancestors == best)
+    a0, ak = ancestors[0], ancestors[k]
+    return ancestors.at[0].set(ak).at[k].set(a0)
+
+
+def _wrap_diff(a):
+    """Wrap an angle difference to [-pi, pi] without the rounding of `wrap_angle` near zero
+    (``(a + pi) mod 2 pi - pi`` loses the low bits of a tiny ``a``; this returns it exactly)."""
+    two_pi = 2 * math.pi
+    return a - two_pi * jnp.round(a / two_pi)
+
+
+def _add_pose(x, d):
+    y = x + d
+    return y.at[2].set(wrap_angle(y[2]))
+
+
+def _inv2(S):
+    """Inverse and log-determinant of a symmetric positive definite 2x2 matrix, in closed form
+    (elementwise, so batches of them vectorise well on every backend)."""
+    a, b, d = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), S[1, 1]
+    det = a * d - b * b
+    inv = jnp.stack([jnp.stack([d, -b]), jnp.stack([-b, a])]) / det
+    return inv, jnp.log(det)
+
+
+def _chol3(A, floor):
+    """Lower Cholesky factor of a symmetric positive (semi-)definite 3x3 matrix, in closed form;
+    the pivots are kept ``>= floor > 0``, so rounding cannot make a near-singular matrix NaN."""
+    l00 = jnp.sqrt(jnp.maximum(A[0, 0], floor))
+    l10 = A[1, 0] / l00
+    l20 = A[2, 0] / l00
+    l11 = jnp.sqrt(jnp.maximum(A[1, 1] - l10 * l10, floor))
+    l21 = (A[2, 1] - l20 * l10) / l11
+    l22 = jnp.sqrt(jnp.maximum(A[2, 2] - l20 * l20 - l21 * l21, floor))
+    z = jnp.zeros_like(l00)
+    return jnp.stack([jnp.stack([l00, z, z]), jnp.stack([l10, l11, z]), jnp.stack([l20, l21, l22])])
+
+
+def _mvn_logpdf(x, L):
+    """``log N(x; 0, L L^T)`` for a lower-triangular 3x3 ``L`` (forward substitution)."""
+    v0 = x[0] / L[0, 0]
+    v1 = (x[1] - L[1, 0] * v0) / L[1, 1]
+    v2 = (x[2] - L[2, 0] * v0 - L[2, 1] * v1) / L[2, 2]
+    maha = v0 * v0 + v1 * v1 + v2 * v2
+    return -0.5 * maha - jnp.sum(jnp.log(jnp.diagonal(L))) - 1.5 * _LOG_2PI
+
+
+def _jitter(P):
+    """A tiny diagonal loading relative to the dtype's resolution and ``P``'s scale, so that a
+    (near-)singular covariance (e.g. zero control noise) can be Cholesky-factored."""
+    eps = jnp.finfo(P.dtype).eps
+    scale = jnp.abs(jnp.trace(P)) / P.shape[-1]
+    return eps * scale + eps * eps
+
+
+def _chol_jittered(P, jitter):
+    """Cholesky factor of ``P + jitter I`` for a symmetric positive semi-definite ``P``."""
+    n = P.shape[-1]
+    A = symmetrize(P) + jitter * jnp.eye(n, dtype=P.dtype)
+    return _chol3(A, jitter) if n == 3 else jnp.linalg.cholesky(A)
+
+
+def _is_int(x) -> bool:
+    try:
+        return int(x) == x
+    except (TypeError, ValueError):
+        return False
+
+
+def _default_float():
+    return jnp.zeros(()).dtype
+
+
+def _check_choice(name, value, choices):
+    if value not in choices:
+        raise ValueError(f"FastSLAM: {name} must be one of {choices}, got {value!r}")
