@@ -44,7 +44,10 @@ class FastSLAMState(eqx.Module):
     - `origin` ``(P,)``: the initial particle each particle descends from (updated at every
       resampling; the number of distinct values is the number of surviving initial lineages);
     - `dropped`: observations that needed a new landmark but found no free slot (the largest
-      count over the particles, summed over epochs); `bad_data`: invalid measurements seen.
+      count over the particles, summed over epochs); `bad_data`: invalid measurements seen;
+    - `estimate` ``((3,), (3, 3))``: the weighted pose mean and covariance of the last update,
+      taken after reweighting and *before* resampling (resampling adds variance and duplicates
+      particles; the estimate is best read from the weighted set).
     """
 
     poses: Float[Array, "P 3"]
@@ -57,6 +60,7 @@ class FastSLAMState(eqx.Module):
     origin: Int[Array, " P"]
     dropped: Int[Array, ""]
     bad_data: Bool[Array, ""]
+    estimate: tuple[Float[Array, " 3"], Float[Array, "3 3"]]
 
 
 class FastSLAMInfo(eqx.Module):
@@ -226,6 +230,7 @@ class FastSLAM(AbstractFilter):
             origin=jnp.arange(P, dtype=jnp.int32),
             dropped=jnp.zeros((), jnp.int32),
             bad_data=jnp.zeros((), bool),
+            estimate=_weighted_pose(poses, jnp.full((P,), -math.log(P), dtype)),
         )
 
     def predict(self, state, params, controls, dt, *, key=None):
@@ -317,6 +322,8 @@ class FastSLAM(AbstractFilter):
         info_nis, info_assoc = nis[best], assoc[best]
         info_expected = expected_association(state.active[best], state.slot_id[best], ids, valid)
 
+        estimate = _weighted_pose(poses, lw)
+
         # Resample with static shapes: the identity selection when N_eff is large enough.
         do = neff < self.resample_threshold * P
         anc = _best_first(RESAMPLERS[self.resample](k_res, lw), best)
@@ -340,6 +347,7 @@ class FastSLAM(AbstractFilter):
             origin=origin,
             dropped=state.dropped + jnp.max(n_drop).astype(jnp.int32),
             bad_data=state.bad_data | bad,
+            estimate=estimate,
         )
         info = FastSLAMInfo(
             nis=info_nis,
@@ -354,17 +362,9 @@ class FastSLAM(AbstractFilter):
 
     # -- read-outs ----------------------------------------------------------------------------
     def pose_estimate(self, state):
-        """The weighted particle mean (circular mean of the heading) and the weighted covariance
-        (heading differences wrapped)."""
-        w = jnp.exp(normalise_log_weights(state.log_weights))
-        p = state.poses
-        xy = w @ p[:, :2]
-        phi = jnp.arctan2(w @ jnp.sin(p[:, 2]), w @ jnp.cos(p[:, 2]))
-        mean = jnp.concatenate([xy, phi[None]])
-        d = p - mean[None]
-        d = d.at[:, 2].set(_wrap_diff(d[:, 2]))
-        cov = jnp.einsum("p,pi,pj->ij", w, d, d)
-        return mean, symmetrize(cov)
+        """The weighted particle mean (circular mean of the heading) and weighted covariance
+        (heading differences wrapped) of the last update, before resampling."""
+        return state.estimate
 
     def map_estimate(self, state):
         """The map ``(means, covs, active, slot_id)`` of the highest-weight particle."""
@@ -557,6 +557,18 @@ class FastSLAM(AbstractFilter):
             one, carry, (z, assoc, ids)
         )
         return means, covs, active, slot_id, ll, assoc, n_drop
+
+
+def _weighted_pose(poses, log_weights):
+    """Weighted mean (circular mean heading) and weighted covariance of particle poses."""
+    w = jnp.exp(normalise_log_weights(log_weights))
+    xy = w @ poses[:, :2]
+    phi = jnp.arctan2(w @ jnp.sin(poses[:, 2]), w @ jnp.cos(poses[:, 2]))
+    mean = jnp.concatenate([xy, phi[None]])
+    d = poses - mean[None]
+    d = d.at[:, 2].set(_wrap_diff(d[:, 2]))
+    cov = jnp.einsum("p,pi,pj->ij", w, d, d)
+    return mean, symmetrize(cov)
 
 
 def _landmark_update(sensor, pose, m, C, z, R):
