@@ -9,8 +9,10 @@ from . import (
     filters as filters,
     metrics as metrics,
     models as models,
+    replay as replay,
     scenarios as scenarios,
     sim as sim,
+    tuning as tuning,
 )
 from ._misc import wrap_angle as wrap_angle
 from ._solution import RESULTS as RESULTS
@@ -29,6 +31,7 @@ from .filters import (
 from .models import (
     AbstractMotionModel as AbstractMotionModel,
     AbstractObservationModel as AbstractObservationModel,
+    AcfrUte as AcfrUte,
     Bicycle as Bicycle,
     NoiseParams as NoiseParams,
     RangeBearing as RangeBearing,
@@ -42,5 +45,6 @@ from .sim import (
     Truth as Truth,
     simulate as simulate,
 )
+from .tuning import FitResult as FitResult, ModelParams as ModelParams, fit as fit
 
 __version__ = "0.1.0"

@@ -414,6 +414,59 @@ def cmd_filter(args) -> int:
     return 0 if code == 0 else 1
 
 
+def cmd_tune(args) -> int:
+    from .tuning import tune_job
+
+    scenario = _build_scenario(args)
+    t0 = time.perf_counter()
+    report = tune_job(
+        scenario,
+        runs=args.runs,
+        seed=args.seed,
+        out_dir=args.out,
+        association=args.association,
+        start_factor=args.start_factor,
+        fit_steering_bias=args.fit_steering_bias,
+        fit_range_bias=args.fit_range_bias,
+        fit_wheelbase=args.fit_wheelbase,
+        steering_bias_deg=args.steering_bias_deg,
+        range_bias=args.range_bias,
+        loss=args.loss,
+        solver=args.solver,
+        max_steps=args.max_steps,
+    )
+    print(f"tuned in {time.perf_counter() - t0:.1f} s -> {args.out}/tune.json, tune.png")
+    for k in ("true", "initial", "fitted"):
+        if k in report:
+            print(f"  {k:>8}: {report[k]}")
+    return 0
+
+
+def cmd_convert(args) -> int:
+    from .replay import convert_victoria_park
+
+    info = convert_victoria_park(args.data, args.out)
+    print(f"wrote {args.out}: {info}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from .replay import replay_job
+
+    s = replay_job(
+        args.log,
+        args.out,
+        filter=args.filter,
+        association=args.association,
+        capacity=args.capacity,
+        num_particles=args.particles,
+        seed=args.seed,
+    )
+    keys = ("seconds", "realtime_factor", "landmarks", "nis_mean", "ate_vs_groundtruth", "result")
+    print(", ".join(f"{k} {s.get(k)}" for k in keys), f"-> {args.out}/")
+    return 0 if not s.get("result") else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxslam", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -458,6 +511,38 @@ def build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--seed", type=int, default=0, help="PRNG seed of particle filters")
     fi.add_argument("--out", default="est.npz")
     fi.set_defaults(func=cmd_filter)
+    tu = sub.add_parser("tune", help="fit noise (and model) parameters by gradient")
+    _scenario_args(tu)
+    tu.add_argument("--runs", type=int, default=50)
+    tu.add_argument("--seed", type=int, default=0)
+    tu.add_argument("--association", default="known", choices=["known", "nn"])
+    tu.add_argument("--start-factor", type=float, default=3.0, help="initial sigmas x this")
+    tu.add_argument("--fit-steering-bias", action="store_true")
+    tu.add_argument("--fit-range-bias", action="store_true")
+    tu.add_argument("--fit-wheelbase", action="store_true")
+    tu.add_argument("--steering-bias-deg", type=float, default=0.0, help="true bias simulated")
+    tu.add_argument("--range-bias", type=float, default=0.0, help="true range bias simulated")
+    tu.add_argument("--loss", default="nll", help="nll (innovation likelihood), pose or nees")
+    tu.add_argument("--solver", default="bfgs", choices=["bfgs", "lm"])
+    tu.add_argument("--max-steps", type=int, default=100)
+    tu.add_argument("--out", default="tune_out")
+    tu.set_defaults(func=cmd_tune)
+
+    co = sub.add_parser("convert", help="convert a dataset to the generic log format")
+    co.add_argument("dataset", choices=["victoria-park"])
+    co.add_argument("--data", required=True, help="folder with aa3_dr.mat, aa3_gpsx.mat, ...")
+    co.add_argument("--out", required=True, help="log folder to write")
+    co.set_defaults(func=cmd_convert)
+
+    rp = sub.add_parser("replay", help="replay a log folder with a SLAM filter")
+    rp.add_argument("log", help="log folder (log.json, controls.csv, observations.csv, ...)")
+    rp.add_argument("--filter", default="ekf", choices=["ekf", "fastslam2"])
+    rp.add_argument("--association", default="nn", choices=["known", "nn", "jcbb"])
+    rp.add_argument("--capacity", type=int)
+    rp.add_argument("--particles", type=int, default=100)
+    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--out", default="replay_out")
+    rp.set_defaults(func=cmd_replay)
     return p
 
 

@@ -345,3 +345,13 @@ def test_known_ids_beyond_capacity_are_reported(webmap):
     tr = js.run_filter(ekf, webmap.noise(), m, throw=False)
     assert int(np.sum(np.asarray(m.ids) >= 10)) > 0
     assert tr.result == js.RESULTS.capacity_exceeded
+
+
+def test_jcbb_association_in_the_filter_is_correct(webmap):
+    data = js.simulate(jr.key(4), webmap)
+    m = jax.tree.map(lambda a: a[:300], data.measurements)
+    tr = js.run_filter(js.EKFSLAM.from_scenario(webmap, association="jcbb"), webmap.noise(), m)
+    assoc, expected, valid = map(np.asarray, (tr.info.assoc, tr.info.expected, m.valid))
+    decided = valid & (assoc != js.filters.DISCARDED)
+    assert decided.sum() > 100
+    assert np.mean(assoc[decided] == expected[decided]) > 0.995

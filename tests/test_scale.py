@@ -16,6 +16,7 @@ import pytest
 
 import jaxslam as js
 
+
 def small_config(tmp_path):
     """A short course (~200 m) so these tests spend their time on what they test."""
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))

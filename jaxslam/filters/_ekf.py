@@ -24,6 +24,7 @@ from ._association import (
     nearest_neighbour,
 )
 from ._base import AbstractFilter
+from ._jcbb import jcbb
 
 _LOG_2PI = math.log(2 * math.pi)
 
@@ -89,7 +90,7 @@ class EKFSLAM(AbstractFilter):
     motion: AbstractMotionModel
     sensor: RangeBearing
     capacity: int = eqx.field(static=True)
-    association: Literal["nn", "known"] = eqx.field(static=True)
+    association: Literal["nn", "known", "jcbb"] = eqx.field(static=True)
     update_mode: Literal["batch", "sequential"] = eqx.field(static=True)
     form: Literal["cholesky", "joseph"] = eqx.field(static=True)
     gate_accept: float = eqx.field(static=True)
@@ -103,7 +104,7 @@ class EKFSLAM(AbstractFilter):
         sensor: RangeBearing,
         capacity: int,
         *,
-        association: Literal["nn", "known"] = "nn",
+        association: Literal["nn", "known", "jcbb"] = "nn",
         update_mode: Literal["batch", "sequential"] = "batch",
         form: Literal["cholesky", "joseph"] = "cholesky",
         gate_accept: float = 4.0,
@@ -117,7 +118,9 @@ class EKFSLAM(AbstractFilter):
         - `sensor`: the observation model (`jaxslam.RangeBearing`).
         - `capacity`: the number of landmark slots ``N`` (static; changing it recompiles).
         - `association`: ``"known"`` (the measurements' true ids; slot = id, so ids must be
-          ``< capacity``) or ``"nn"`` (nearest neighbour, individual compatibility).
+          ``< capacity``), ``"nn"`` (nearest neighbour, individual compatibility) or ``"jcbb"``
+          (joint compatibility branch and bound, Neira & Tardos 2001; bounded search). The
+          association is discrete: it is chosen on the forward pass and held fixed for gradients.
         - `update_mode`: ``"batch"`` (one joint update per scan, linearised at the predicted
           state) or ``"sequential"`` (one observation at a time, re-linearised each time).
         - `form`: ``"cholesky"`` or ``"joseph"`` covariance update.
@@ -127,7 +130,7 @@ class EKFSLAM(AbstractFilter):
         """
         if int(capacity) != capacity or capacity < 1:
             raise ValueError(f"EKFSLAM: capacity must be a positive integer, got {capacity!r}")
-        _check_choice("association", association, ("nn", "known"))
+        _check_choice("association", association, ("nn", "known", "jcbb"))
         _check_choice("update_mode", update_mode, ("batch", "sequential"))
         _check_choice("form", form, ("cholesky", "joseph"))
         if not 0 <= gate_accept <= gate_new:
@@ -214,7 +217,21 @@ class EKFSLAM(AbstractFilter):
         zhat, Hv, Hf = self._predict_observations(state.mean)
         S = self._innovation_covariances(state.cov, Hv, Hf, R)
         nis_all, nd_all = individual_compatibility(self.sensor, z, zhat, S)
-        if self.association == "nn":  # discrete: chosen on the forward pass, fixed for gradients
+        if self.association == "jcbb":  # joint compatibility; discrete, as nearest neighbour
+            assoc = jcbb(
+                self.sensor,
+                z,
+                valid,
+                jax.lax.stop_gradient(zhat),
+                jax.lax.stop_gradient(Hv),
+                jax.lax.stop_gradient(Hf),
+                jax.lax.stop_gradient(state.cov),
+                R,
+                state.active,
+                gate_accept=self.gate_accept,
+                gate_new=self.gate_new,
+            )
+        elif self.association == "nn":  # discrete: chosen on the forward pass, fixed for gradients
             assoc = nearest_neighbour(
                 jax.lax.stop_gradient(nis_all),
                 jax.lax.stop_gradient(nd_all),

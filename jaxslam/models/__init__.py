@@ -1,5 +1,6 @@
 """Motion and observation models and their noise."""
 
+from ._acfr import AcfrUte as AcfrUte, WhiteControlNoise as WhiteControlNoise
 from ._base import (
     AbstractMotionModel as AbstractMotionModel,
     AbstractObservationModel as AbstractObservationModel,

@@ -1,0 +1,499 @@
+"""Replaying real logs: job functions behind ``jaxslam convert`` and ``jaxslam replay``.
+
+```python
+import jax
+jax.config.update("jax_enable_x64", True)
+from jaxslam import replay
+
+replay.convert_victoria_park("../shared/data/victoria_park", "vp_log")
+summary = replay.replay_job("vp_log", "out_vp", filter="ekf", association="nn")
+```
+
+`replay_job` writes to its output folder:
+
+- ``trajectory.tum``: the pose after each epoch, ``t x y z qx qy qz qw`` (TUM format, as read by
+  the `evo` tool; z = 0, the heading as a rotation about z);
+- ``map.csv``: ``id,x,y,var_x,cov_xy,var_y,true_id`` for every mapped landmark (``id`` the
+  slot; ``true_id`` the id of the observation that created it, empty where unknown);
+- ``summary.json``: settings, timing (``seconds`` of filtering without compilation,
+  ``compile_seconds``, ``realtime_factor`` = log duration / ``seconds``), ``landmarks``,
+  ``nis_mean``, ``fraction_nis_inside_band``, association counts, ``ate_vs_groundtruth`` after a
+  rigid alignment (where the log has ground truth) and ``landmark_rmse`` (where it has
+  ``landmarks.csv``);
+- ``map.png``: landmarks with 2-sigma ellipses, the estimated path and the ground truth (e.g.
+  GPS) brought into the map frame; ``nis.png``: the NIS of every update over time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from ._io import atomic_path, write_json
+
+FILTERS = ("ekf", "fastslam2")
+ASSOCIATIONS = ("known", "nn", "jcbb")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayResult:
+    """The outcome of `replay` (numpy arrays; ``K`` epochs, ``M`` observation slots)."""
+
+    t: np.ndarray  # (K,) epoch times
+    pose: np.ndarray  # (K, 3)
+    pose_cov: np.ndarray  # (K, 3, 3)
+    nis: np.ndarray  # (K, M), 0 where not updated
+    assoc: np.ndarray  # (K, M) slot or NEW / DISCARDED / INVALID / DROPPED
+    map_mean: np.ndarray  # (N, 2)
+    map_cov: np.ndarray  # (N, 2, 2)
+    map_active: np.ndarray  # (N,)
+    map_ids: np.ndarray  # (N,)
+    result: str  # "" on success, else the failure message
+    dropped_landmarks: int  # new landmarks refused for lack of capacity
+    compile_seconds: float
+    seconds: float  # filtering time without compilation
+    duration: float  # seconds of log replayed
+    settings: dict[str, Any]
+
+
+def _resolve(log, name, value, default):
+    if value is not None:
+        return value
+    return log.config.filter.get(name, default)
+
+
+def replay(
+    log,
+    *,
+    filter: str = "ekf",
+    association: str = "nn",
+    capacity: int | None = None,
+    gate_accept: float | None = None,
+    gate_new: float | None = None,
+    update: str = "batch",
+    max_steps: int | None = None,
+    min_range: float | None = None,
+    max_range: float | None = None,
+    noise=None,
+    num_particles: int = 100,
+    seed: int = 0,
+) -> ReplayResult:
+    """Run a SLAM filter over a log (`jaxslam.data.Log` or a log folder).
+
+    **Arguments:**
+
+    - `log`: the log, or the path of a log folder.
+    - `filter`: ``"ekf"`` (`EKFSLAM`) or ``"fastslam2"`` (FastSLAM 2.0, `num_particles`).
+    - `association`: ``"known"`` (the observations' ids), ``"nn"`` or ``"jcbb"`` (as the filter
+      supports them).
+    - `capacity`: landmark slots (static; the cost of an EKF epoch grows with its square).
+      Default: the log's ``filter.capacity`` (for known association at least 1 + the largest
+      id, since slot = id), else 400. Overflow is reported in `ReplayResult.result` and
+      `ReplayResult.dropped_landmarks`.
+    - `gate_accept`, `gate_new`: the association gates (default: the log's, else 4 and 25).
+    - `update`: ``"batch"`` or ``"sequential"`` EKF update.
+    - `max_steps`: bound the control steps per epoch (`jaxslam.data.log_epochs`; default:
+      the log's ``filter.max_steps``, else the largest number between two scans).
+    - `min_range`, `max_range`: use only observations in this range (default: the log's
+      ``filter`` section, else all).
+    - `noise`: `NoiseParams` overriding the log's noise.
+    - `num_particles`, `seed`: FastSLAM only.
+    """
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    from . import filters as F
+    from ._solution import RESULTS
+    from .data import Log, read_log
+
+    if not isinstance(log, Log):
+        log = read_log(log)
+    if filter not in FILTERS:
+        raise ValueError(f"replay: filter must be one of {FILTERS}, got {filter!r}")
+    if association not in ASSOCIATIONS:
+        raise ValueError(f"replay: association must be one of {ASSOCIATIONS}, got {association!r}")
+    if association == "known" and not log.has_ids:
+        raise ValueError(
+            "replay: association 'known' needs an `id` column in observations.csv "
+            f"({log.folder or 'the log'} has none)"
+        )
+    cfg = log.config
+    max_steps = _resolve(log, "max_steps", max_steps, None)
+    ep = log.epochs(max_steps=max_steps, min_range=min_range, max_range=max_range)
+    meas = ep.measurements
+    if capacity is None:
+        if association == "known":
+            need = int(max(int(np.max(np.asarray(meas.ids))) + 1, 1))  # slot = id
+            capacity = max(need, int(cfg.filter.get("capacity", need)))
+        else:
+            capacity = int(cfg.filter.get("capacity", 400))
+    ga = float(_resolve(log, "gate_accept", gate_accept, 4.0))
+    gn = float(_resolve(log, "gate_new", gate_new, 25.0))
+    motion, sensor = cfg.motion_model(), cfg.sensor()
+    params = cfg.noise() if noise is None else noise
+    kw = dict(association=association, gate_accept=ga, gate_new=gn)
+    if filter == "ekf":
+        filt = F.EKFSLAM(motion, sensor, capacity, update_mode=update, **kw)
+        key = None
+    else:
+        FastSLAM = getattr(F, "FastSLAM", None)
+        if FastSLAM is None:
+            try:
+                from .filters._fastslam import FastSLAM
+            except ImportError:
+                raise ValueError("replay: this jaxslam has no FastSLAM filter") from None
+        filt = FastSLAM(motion, sensor, capacity, num_particles=num_particles, version=2, **kw)
+        key = jr.key(seed)
+    dtype = meas.controls.dtype
+    pose0 = jnp.asarray(cfg.initial_pose, dtype)
+    cov0 = jnp.asarray(cfg.initial_cov, dtype)
+    run = F.run_filter
+    args = (filt, params, meas)
+    kwargs = dict(init_pose=pose0, init_cov=cov0, key=key, throw=False)
+    t0 = time.perf_counter()
+    compiled = run.lower(*args, **kwargs).compile()
+    t1 = time.perf_counter()
+    trace = compiled(*args, **kwargs)
+    jax.block_until_ready(trace.pose)
+    t2 = time.perf_counter()
+    means, covs, active, ids = filt.map_estimate(trace.final_state)
+    code = int(trace.result._value)
+    dropped = int(np.asarray(trace.final_state.dropped))
+    settings = {
+        "filter": filter,
+        "association": association,
+        "capacity": capacity,
+        "gate_accept": ga,
+        "gate_new": gn,
+        "update": update,
+        "max_steps": max_steps,
+        "min_range": float(cfg.filter.get("min_range", 0.0) if min_range is None else min_range),
+        "max_range": _finite_or_none(
+            float(cfg.filter.get("max_range", math.inf) if max_range is None else max_range)
+        ),
+        "epochs": int(meas.num_epochs),
+        "steps_per_epoch": int(meas.dt.shape[1]),
+        "obs_slots": int(meas.z.shape[1]),
+        "obs_outside_range_limits": int(ep.dropped_obs),
+        "dtype": str(dtype),
+        "noise_std": {
+            "control": dict(zip(cfg.control_columns, np.asarray(params.control_std).tolist())),
+            "nominal_dt": cfg.nominal_dt,
+            "observation": dict(zip(("range", "bearing"), np.asarray(params.obs_std).tolist())),
+        },
+    }
+    if filter == "fastslam2":
+        settings.update(num_particles=num_particles, seed=seed)
+    return ReplayResult(
+        t=np.asarray(ep.t),
+        pose=np.asarray(trace.pose),
+        pose_cov=np.asarray(trace.pose_cov),
+        nis=np.asarray(trace.info.nis),
+        assoc=np.asarray(trace.info.assoc),
+        map_mean=np.asarray(means),
+        map_cov=np.asarray(covs),
+        map_active=np.asarray(active),
+        map_ids=np.asarray(ids),
+        result=RESULTS[code] if code else "",
+        dropped_landmarks=dropped,
+        compile_seconds=t1 - t0,
+        seconds=t2 - t1,
+        duration=float(ep.t[-1] - ep.t[0]) if len(ep.t) > 1 else 0.0,
+        settings=settings,
+    )
+
+
+def _finite_or_none(v: float):
+    return v if math.isfinite(v) else None
+
+
+# -- statistics ---------------------------------------------------------------------------------
+
+
+def nis_statistics(res: ReplayResult, gate_accept: float) -> dict[str, Any]:
+    """NIS of the updated observations: the mean (with what a consistent filter gives under the
+    acceptance gate, ``E[chi2_2 | chi2_2 < gate]``), and the fraction of epochs whose summed NIS
+    over their ``m`` updates lies inside the two-sided 95 % band of ``chi2_{2m}``."""
+    from .metrics import chi2_ppf
+
+    upd = res.assoc >= 0
+    n = int(upd.sum())
+    g = float(gate_accept)
+    e = math.exp(-g / 2)
+    expected = 2.0 - g * e / (1.0 - e) if g > 0 else float("nan")
+    if n == 0:
+        return {
+            "nis_mean": None,
+            "nis_mean_consistent_gated": expected,
+            "updates": 0,
+            "fraction_nis_inside_band": None,
+        }
+    m = upd.sum(axis=1)
+    tot = np.where(upd, res.nis, 0.0).sum(axis=1)
+    inside = []
+    bands = {}
+    for k in np.unique(m[m > 0]):
+        bands[int(k)] = (chi2_ppf(0.025, 2 * int(k)), chi2_ppf(0.975, 2 * int(k)))
+    for mk, tk in zip(m, tot):
+        if mk > 0:
+            lo, hi = bands[int(mk)]
+            inside.append(lo <= tk <= hi)
+    return {
+        "nis_mean": float(res.nis[upd].mean()),
+        "nis_median": float(np.median(res.nis[upd])),
+        "nis_mean_consistent_gated": expected,
+        "updates": n,
+        "fraction_nis_inside_band": float(np.mean(inside)),
+    }
+
+
+def trajectory_error(
+    res: ReplayResult, gt_t: np.ndarray, gt_xy: np.ndarray, *, max_gap: float = 1.0
+) -> dict[str, Any]:
+    """ATE of the estimated positions against ground truth (e.g. GPS fixes): the estimate is
+    interpolated linearly at each ground-truth time inside the replayed span whose neighbouring
+    epochs are at most `max_gap` seconds apart, then rigidly aligned (Horn/Umeyama, no scale).
+    Returns the ATE, the number of fixes used and the alignment ``(theta, tx, ty)``."""
+    import jax.numpy as jnp
+
+    from .metrics import align_rigid
+
+    t = res.t
+    inside = (gt_t >= t[0]) & (gt_t <= t[-1])
+    j = np.clip(np.searchsorted(t, gt_t, side="left"), 1, len(t) - 1)
+    gap = t[j] - t[j - 1]
+    use = inside & (gap <= max_gap) if len(t) > 1 else inside
+    if use.sum() < 3:
+        return {"ate_vs_groundtruth": None, "groundtruth_used": int(use.sum())}
+    ex = np.interp(gt_t[use], t, res.pose[:, 0])
+    ey = np.interp(gt_t[use], t, res.pose[:, 1])
+    est = np.stack([ex, ey], axis=1)
+    ref = gt_xy[use, :2]
+    theta, tr = (np.asarray(v) for v in align_rigid(jnp.asarray(est), jnp.asarray(ref)))
+    c, s = math.cos(float(theta)), math.sin(float(theta))
+    aligned = est @ np.array([[c, s], [-s, c]]) + tr
+    err = np.sqrt(np.sum((aligned - ref) ** 2, axis=1))
+    return {
+        "ate_vs_groundtruth": float(np.sqrt(np.mean(err**2))),
+        "ate_max": float(err.max()),
+        "groundtruth_used": int(use.sum()),
+        "groundtruth_rows": int(len(gt_t)),
+        "alignment": {"theta": float(theta), "tx": float(tr[0]), "ty": float(tr[1])},
+    }
+
+
+def landmark_error(res: ReplayResult, landmarks: np.ndarray, landmark_ids: np.ndarray) -> dict:
+    """RMSE of the mapped landmarks against the true ones, in the log frame: by the id of the
+    observation that created each slot where known, else to the nearest true landmark."""
+    act = res.map_active.astype(bool)
+    if not act.any():
+        return {"landmark_rmse": None, "landmarks_scored": 0}
+    means = res.map_mean[act]
+    ids = res.map_ids[act]
+    pos = {int(i): k for k, i in enumerate(landmark_ids)}
+    known = np.array([int(i) in pos for i in ids])
+    if known.all():
+        truth = landmarks[[pos[int(i)] for i in ids]]
+        method = "by id"
+    else:
+        d = np.linalg.norm(means[:, None, :] - landmarks[None, :, :], axis=-1)
+        truth = landmarks[np.argmin(d, axis=1)]
+        method = "nearest true landmark"
+    err = np.sum((means - truth) ** 2, axis=1)
+    return {
+        "landmark_rmse": float(np.sqrt(err.mean())),
+        "landmarks_scored": int(len(err)),
+        "landmark_rmse_method": method,
+    }
+
+
+# -- output files -------------------------------------------------------------------------------
+
+
+def write_tum(path: str, t: np.ndarray, pose: np.ndarray) -> None:
+    """TUM trajectory: ``t x y z qx qy qz qw`` (planar: z = 0, rotation about z)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            for ti, (x, y, phi) in zip(t, pose):
+                fh.write(
+                    f"{ti:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 "
+                    f"{math.sin(phi / 2):.9f} {math.cos(phi / 2):.9f}\n"
+                )
+
+
+def write_map_csv(path: str, res: ReplayResult) -> None:
+    act = np.nonzero(res.map_active)[0]
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write("id,x,y,var_x,cov_xy,var_y,true_id\n")
+            for j in act:
+                m, C, tid = res.map_mean[j], res.map_cov[j], int(res.map_ids[j])
+                vals = (m[0], m[1], C[0, 0], C[0, 1], C[1, 1])
+                fh.write(f"{j},{','.join(repr(float(v)) for v in vals)},{'' if tid < 0 else tid}\n")
+
+
+def _plot_nis(path: str, res: ReplayResult, gate: float, expected: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    upd = res.assoc >= 0
+    k, slot = np.nonzero(upd)
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(res.t[k], res.nis[k, slot], ".", ms=1.0, color="tab:blue", alpha=0.4, label="NIS")
+    m = upd.sum(axis=1)
+    per = np.where(m > 0, np.where(upd, res.nis, 0).sum(axis=1) / np.maximum(m, 1), np.nan)
+    ok = np.isfinite(per)
+    if ok.sum() > 0:
+        w = max(1, min(100, int(ok.sum()) // 20))
+        run = np.convolve(per[ok], np.ones(w) / w, mode="same")
+        ax.plot(res.t[ok], run, color="tab:red", lw=1.2, label=f"mean over {w} epochs")
+    ax.axhline(gate, color="k", lw=0.8, ls=":", label=f"gate {gate:g}")
+    ax.axhline(expected, color="tab:green", lw=1, ls="--", label=f"consistent mean {expected:.2f}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("NIS (2 dof)")
+    ax.set_title("Innovation consistency of the updates")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    plt.close(fig)
+
+
+def replay_job(
+    log_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    filter: str = "ekf",
+    association: str = "nn",
+    capacity: int | None = None,
+    gate_accept: float | None = None,
+    gate_new: float | None = None,
+    update: str = "batch",
+    max_steps: int | None = None,
+    min_range: float | None = None,
+    max_range: float | None = None,
+    num_particles: int = 100,
+    seed: int = 0,
+    plots: bool = True,
+) -> dict[str, Any]:
+    """Replay a log folder with a SLAM filter and write the results (see the module docs).
+
+    Arguments as `replay`; `plots=False` skips ``map.png`` and ``nis.png``. Returns the summary
+    (also written as ``summary.json``); ``summary["result"]`` is empty on success, else the
+    failure (e.g. capacity exceeded), in which case the estimates are still written.
+    """
+    from . import __version__
+    from .data import read_log
+
+    log_dir, out_dir = os.fspath(log_dir), os.fspath(out_dir)
+    log = read_log(log_dir)
+    res = replay(
+        log,
+        filter=filter,
+        association=association,
+        capacity=capacity,
+        gate_accept=gate_accept,
+        gate_new=gate_new,
+        update=update,
+        max_steps=max_steps,
+        min_range=min_range,
+        max_range=max_range,
+        num_particles=num_particles,
+        seed=seed,
+    )
+    ga = res.settings["gate_accept"]
+    nis = nis_statistics(res, ga)
+    assoc = res.assoc
+    summary: dict[str, Any] = {
+        "jaxslam_version": __version__,
+        "command": "replay",
+        "log": os.path.abspath(log_dir),
+        **res.settings,
+        "result": res.result,
+        "seconds": res.seconds,
+        "compile_seconds": res.compile_seconds,
+        "log_seconds": res.duration,
+        "realtime_factor": res.duration / res.seconds if res.seconds > 0 else None,
+        "landmarks": int(res.map_active.sum()),
+        "landmarks_dropped": res.dropped_landmarks,
+        **nis,
+        "observations": int((assoc != -3).sum()),
+        "new": int((assoc == -1).sum()),
+        "discarded": int((assoc == -2).sum()),
+    }
+    gt_aligned = None
+    if log.groundtruth is not None:
+        te = trajectory_error(res, log.groundtruth_t, log.groundtruth)
+        summary.update(te)
+        if te.get("alignment"):
+            a = te["alignment"]
+            c, s = math.cos(a["theta"]), math.sin(a["theta"])
+            # ground truth in the map frame: the inverse of the estimate -> truth alignment
+            d = log.groundtruth[:, :2] - np.array([a["tx"], a["ty"]])
+            gt_aligned = d @ np.array([[c, -s], [s, c]])
+    else:
+        summary["ate_vs_groundtruth"] = None
+    if log.landmarks is not None:
+        summary.update(landmark_error(res, log.landmarks, log.landmark_ids))
+    else:
+        summary["landmark_rmse"] = None
+    os.makedirs(out_dir, exist_ok=True)
+    write_tum(os.path.join(out_dir, "trajectory.tum"), res.t, res.pose)
+    write_map_csv(os.path.join(out_dir, "map.csv"), res)
+    write_json(os.path.join(out_dir, "summary.json"), _json_safe(summary))
+    if plots:
+        _plot_map(out_dir, log, res, gt_aligned, summary)
+        _plot_nis(os.path.join(out_dir, "nis.png"), res, ga, nis["nis_mean_consistent_gated"])
+    return summary
+
+
+def _plot_map(out_dir, log, res, gt_aligned, summary):
+    from . import plot
+
+    name = log.config.meta.get("name", "")
+    label = "GPS (aligned)" if name == "victoria_park" else "ground truth (aligned)"
+    plot.slam_map(
+        os.path.join(out_dir, "map.png"),
+        true_landmarks=log.landmarks,
+        est_means=res.map_mean,
+        est_covs=res.map_cov,
+        est_active=res.map_active,
+        est_path=res.pose[:, :2],
+        extra_path=gt_aligned,
+        extra_label=label,
+        title=(
+            f"{summary['filter']} / {summary['association']}: {summary['landmarks']} landmarks, "
+            f"ATE {summary['ate_vs_groundtruth']:.2f} m"
+            if summary.get("ate_vs_groundtruth") is not None
+            else f"{summary['filter']} / {summary['association']}: {summary['landmarks']} landmarks"
+        ),
+    )
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.generic):
+        return _json_safe(obj.item())
+    return obj
+
+
+def convert_victoria_park(data_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict:
+    """Convert the ACFR Victoria Park files in `data_dir` to a generic log folder `out_dir`
+    (`jaxslam.data.victoria_park_log`); returns `jaxslam.data.validate_log` of the result."""
+    from .data import validate_log, victoria_park_log, write_log
+
+    write_log(out_dir, victoria_park_log(data_dir))
+    return validate_log(out_dir)
