@@ -289,7 +289,7 @@ class FastSLAM(AbstractFilter):
         R = params.R.astype(dtype)
         valid = meas.valid
         zraw = jnp.asarray(meas.z).astype(dtype)
-        bad = jnp.any(valid[:, None] & ~jnp.isfinite(zraw)) | jnp.any(valid & (zraw[:, 0] < 0))
+        bad = jnp.any(valid & ~self.sensor.is_valid(zraw))
         z = jnp.where(valid[:, None], zraw, 0.0)
         ids = meas.ids.astype(jnp.int32)
         k_prop, k_res = jr.split(key)
