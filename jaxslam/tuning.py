@@ -351,6 +351,15 @@ def innovation_nll(
     prediction-error decomposition of ``-log p(z_1:K | u_1:K, params)``, up to the EKF's
     linearisation), averaged over the runs of a batch. Needs no ground truth.
 
+    The sum runs over the observations the filter updated with. With known association that
+    is every observation of a mapped landmark, a set fixed by the data. With nearest-neighbour
+    (or other gated) association it is the set that passed the gates, which depends on the
+    parameters: each accepted observation adds roughly ``-log(2 pi) - log det(S)/2 > 0``, so
+    the NLL then favours noise large enough to accept more observations and is not the
+    likelihood of fixed data (on the reference map, a x3 start converged to process noise ~2.8x
+    the truth). Tune nn filters on data with known association (simulation) or from a start near
+    the truth.
+
     **Arguments:**
 
     - `filt`: the base filter (`EKFSLAM`).
