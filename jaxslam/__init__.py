@@ -45,6 +45,13 @@ from .sim import (
     Truth as Truth,
     simulate as simulate,
 )
-from .tuning import FitResult as FitResult, ModelParams as ModelParams, fit as fit
+from .tuning import (
+    FitResult as FitResult,
+    ModelParams as ModelParams,
+    RangeBias as RangeBias,
+    SteeringBias as SteeringBias,
+    fit as fit,
+    innovation_nll as innovation_nll,
+)
 
 __version__ = "0.1.0"
