@@ -88,7 +88,8 @@ def test_simulate_then_filter_roundtrip(tmp_path):
         js.EKFSLAM.from_scenario(scn, association="known"), scn.noise(), data.measurements
     )
     np.testing.assert_allclose(e["pose"], tr.pose, atol=1e-12)
-    assert e["map_active"].sum() == 35 or e["map_active"].sum() > 25
+    np.testing.assert_array_equal(e["map_active"], tr.final_state.active)
+    np.testing.assert_allclose(e["map_mean"], tr.final_state.mean[3:].reshape(-1, 2), atol=1e-12)
 
 
 def test_filter_reports_bad_data_with_its_location(tmp_path):
