@@ -24,6 +24,7 @@ from .filters import (
     FastSLAM as FastSLAM,
     FastSLAMInfo as FastSLAMInfo,
     FastSLAMState as FastSLAMState,
+    IdealTruth as IdealTruth,
     SaveAt as SaveAt,
     Trace as Trace,
     run_filter as run_filter,

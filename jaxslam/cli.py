@@ -10,7 +10,14 @@ import time
 
 import numpy as np
 
-FILTERS = ["ekf", "fastslam1", "fastslam2"]
+# EKF-SLAM variants (SLAM_REFERENCE §6) and the particle filters.
+EKF_VARIANTS = {
+    "ekf": {},
+    "iekf": {},  # + iterations
+    "ekf-fej": {"linearization": "fej"},
+    "ekf-ideal": {"linearization": "ideal"},
+}
+FILTERS = [*EKF_VARIANTS, "fastslam1", "fastslam2"]
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -27,7 +34,13 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
         "--filter",
         default="ekf",
         choices=FILTERS,
-        help="the SLAM filter (default ekf)",
+        help="the SLAM filter (default ekf): EKF-SLAM, the iterated EKF, first-estimates "
+        "Jacobians (FEJ), Jacobians at the truth (ideal, simulation only), FastSLAM 1.0/2.0",
+    )
+    g.add_argument(
+        "--iterations",
+        type=int,
+        help="measurement-update iterations of --filter iekf (default 3)",
     )
     g.add_argument("--particles", type=int, default=100, help="FastSLAM particles (default 100)")
     g.add_argument(
@@ -81,16 +94,23 @@ def _build_scenario(args):
 def _build_filter(args, scenario):
     from .filters import EKFSLAM, FastSLAM
 
-    if args.filter == "ekf":
+    iterations = getattr(args, "iterations", None)
+    if iterations is not None and args.filter != "iekf":
+        raise SystemExit("jaxslam: error: --iterations goes with --filter iekf")
+    if args.filter in EKF_VARIANTS:
+        kw = dict(EKF_VARIANTS[args.filter])
+        if args.filter == "iekf":
+            kw["iterations"] = 3 if iterations is None else iterations
         return EKFSLAM.from_scenario(
             scenario,
             capacity=args.capacity,
             association=args.association,
             update_mode=args.update,
             heading_sensor=args.heading_sensor,
+            **kw,
         )
     if args.heading_sensor:
-        raise SystemExit("jaxslam: error: --heading-sensor is only implemented for --filter ekf")
+        raise SystemExit("jaxslam: error: --heading-sensor is only implemented for the EKFs")
     return FastSLAM.from_scenario(
         scenario,
         capacity=args.capacity,
@@ -207,9 +227,10 @@ def cmd_montecarlo(args) -> int:
                 "resample": args.resample,
                 "resample_threshold": args.resample_threshold,
             }
-            if args.filter != "ekf"
+            if args.filter.startswith("fastslam")
             else {}
         ),
+        **({"iterations": filt.iterations} if args.filter == "iekf" else {}),
         "association": args.association,
         "update": args.update,
         "heading_sensor": args.heading_sensor,
@@ -380,6 +401,11 @@ def cmd_filter(args) -> int:
         if args.association == "nn":
             cap = max(cap, int(np.asarray(meas.valid).sum(axis=1).max(initial=0)) * 8, 64)
     args.capacity = cap
+    if args.filter == "ekf-ideal":
+        raise SystemExit(
+            "jaxslam: error: --filter ekf-ideal needs the true course at every control step, "
+            "which only a simulated study has: use `jaxslam montecarlo --filter ekf-ideal`"
+        )
     filt = _build_filter(args, scenario)
     pose0 = np.asarray(f["start_pose"], dtype=float) if "start_pose" in f else np.zeros(3)
     import jax.random as jr

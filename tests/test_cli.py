@@ -154,3 +154,33 @@ def test_montecarlo_fastslam_reports_particle_statistics(tmp_path):
     assert 0.0 <= s["resample_fraction"] <= 1.0
     assert 1.0 <= s["distinct_ancestors_final"] <= 20.0
     assert s["failed_runs"] == 0
+
+
+@pytest.mark.parametrize(
+    "name, kw",
+    [
+        ("iekf", {"iterations": 2}),
+        ("ekf-ideal", {"linearization": "ideal"}),
+    ],
+)
+def test_montecarlo_ekf_variants_agree_with_the_api(tmp_path, name, kw):
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
+    cfg = tmp_path / "small.json"
+    cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
+    out = tmp_path / name
+    extra = ["--iterations", "2"] if name == "iekf" else []
+    args = ["montecarlo", "--filter", name, *extra, "--association", "known", "--runs", "2"]
+    assert main([*args, "--config", str(cfg), "--quiet", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["filter"] == name and s["failed_runs"] == 0
+    assert ("iterations" in s) == (name == "iekf")
+    scn = js.sim.Scenario.create(lm, wp)
+    f = js.EKFSLAM.from_scenario(scn, association="known", **kw)
+    res = js.montecarlo(f, scn.noise(), scn, runs=2, key=jr.key(0))
+    with np.load(out / "results.npz") as r:
+        np.testing.assert_allclose(r["anees_pose"], res.anees_pose, rtol=1e-10)
+
+
+def test_variant_options_are_checked():
+    with pytest.raises(SystemExit, match="--iterations goes with --filter iekf"):
+        main(["montecarlo", "--filter", "ekf", "--iterations", "3", "--runs", "1"])

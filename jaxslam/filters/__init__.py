@@ -12,7 +12,13 @@ from ._association import (
 )
 from ._base import AbstractFilter as AbstractFilter
 from ._driver import SaveAt as SaveAt, Trace as Trace, run_filter as run_filter
-from ._ekf import EKFSLAM as EKFSLAM, EKFInfo as EKFInfo, EKFState as EKFState
+from ._ekf import (
+    EKFSLAM as EKFSLAM,
+    EKFInfo as EKFInfo,
+    EKFState as EKFState,
+    IdealTruth as IdealTruth,
+    Linearization as Linearization,
+)
 from ._fastslam import (
     FastSLAM as FastSLAM,
     FastSLAMInfo as FastSLAMInfo,

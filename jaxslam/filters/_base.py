@@ -95,6 +95,10 @@ class AbstractFilter(eqx.Module):
     def result(self, state: PyTree) -> RESULTS:
         """The failure code of a (final) state: non-finite values, capacity exceeded, ..."""
 
+    def check_data(self, data: Measurements) -> None:
+        """Filter-specific eager checks of a run's `Measurements` (shapes are static), raising
+        an error that names the problem; called by `run_filter`. Default: nothing."""
+
     @property
     def needs_key(self) -> bool:
         """Whether `predict`/`update` draw random numbers (then `run_filter` needs a key)."""

@@ -77,6 +77,7 @@ def check_measurements(filt: AbstractFilter, data: Measurements) -> None:
         raise ValueError(f"run_filter: `valid` must be boolean, got {data.valid.dtype}")
     if not jnp.issubdtype(data.ids.dtype, jnp.integer):
         raise ValueError(f"run_filter: `ids` must be integer, got {data.ids.dtype}")
+    filt.check_data(data)
 
 
 @eqx.filter_jit

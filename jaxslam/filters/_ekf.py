@@ -14,6 +14,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._misc import symmetrize, wrap_angle
 from .._solution import RESULTS
 from ..models import AbstractMotionModel, RangeBearing
+from ..models._base import rigid_jacobian
 from ..sim import Scenario
 from ._association import (
     DROPPED,
@@ -29,13 +30,54 @@ from ._jcbb import jcbb
 _LOG_2PI = math.log(2 * math.pi)
 
 
+class Linearization(eqx.Module):
+    """Where the FEJ and ideal EKFs evaluate their Jacobians (carried in `EKFState.lin`).
+
+    - `pose`: the vehicle's first estimate of its current pose, ``x_{k|k-1}`` (the pose as
+      predicted, before the update that followed);
+    - `landmarks` ``(N, 2)``: each landmark's first estimate (its position when it was added);
+    - `step`: the number of control steps so far (the index into `IdealTruth.poses`).
+    """
+
+    pose: Float[Array, " 3"]
+    landmarks: Float[Array, "N 2"]
+    step: Int[Array, ""]
+
+
+class IdealTruth(eqx.Module):
+    """The true state for the "ideal" EKF (simulation only): `poses` ``(T, 3)``, the true pose
+    before each control step and after the last (index 0 is the start, so a run of ``K`` epochs
+    of ``S`` steps needs ``T >= K S + 1``), and `landmarks` ``(L, 2)``, the true landmark
+    positions indexed by true id (a slot's id is `EKFState.slot_id`)."""
+
+    poses: Float[Array, "T 3"]
+    landmarks: Float[Array, "L 2"]
+
+    def __init__(self, poses, landmarks):
+        poses = jnp.asarray(poses, dtype=float)
+        landmarks = jnp.asarray(landmarks, dtype=float)
+        if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 1:
+            raise ValueError(f"IdealTruth: poses must have shape (T, 3), got {poses.shape}")
+        if landmarks.ndim != 2 or landmarks.shape[1] != 2:
+            raise ValueError(f"IdealTruth: landmarks must have shape (L, 2), got {landmarks.shape}")
+        self.poses = poses
+        self.landmarks = landmarks
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> IdealTruth:
+        """The true course and map of a simulated scenario."""
+        return cls(scenario.course_poses, scenario.landmarks)
+
+
 class EKFState(eqx.Module):
     """EKF-SLAM state: ``mean = (x, y, phi, m_0x, m_0y, ...)`` of size ``3 + 2N`` and its
     covariance; slot ``j`` holds a landmark where ``active[j]``.
 
     ``slot_id[j]`` is the true id of the observation that created slot ``j`` (``-1`` when not
     known), used to score the map against the truth. ``dropped`` counts new landmarks refused for
-    lack of capacity, ``bad_data`` records non-finite or invalid measurements.
+    lack of capacity, ``bad_data`` records non-finite or invalid measurements. ``lin`` holds the
+    linearisation points of the FEJ and ideal variants (`Linearization`; ``None`` for the
+    standard EKF and the IEKF, which linearise at the current estimate).
     """
 
     mean: Float[Array, " n"]
@@ -44,6 +86,7 @@ class EKFState(eqx.Module):
     slot_id: Int[Array, " N"]
     dropped: Int[Array, ""]
     bad_data: Bool[Array, ""]
+    lin: Linearization | None = None
 
 
 class EKFInfo(eqx.Module):
@@ -85,6 +128,20 @@ class EKFSLAM(AbstractFilter):
     association is discrete: nearest neighbour is decided on the forward pass (on
     stop-gradient NIS values) and held fixed for the gradient, i.e. the gradient is that of the
     filter with the association it actually chose.
+
+    **Variants** (SLAM_REFERENCE §6), all the same filter with a different linearisation:
+
+    - ``iterations > 1``: the iterated EKF (Gauss-Newton on the epoch's update, re-linearised
+      at each iterate; ``iterations=1`` is the EKF exactly);
+    - ``linearization="fej"``: first-estimates Jacobians (Huang, Mourikis & Roumeliotis 2008):
+      the vehicle transition between the pose's first estimates ``x_{k|k-1} -> x_{k+1|k}``,
+      observation and initialisation Jacobians at the predicted pose and each landmark's first
+      estimate; the linearised system keeps the three unobservable directions (x, y, heading);
+    - ``linearization="ideal"``: every Jacobian at the true state (`IdealTruth`, simulation
+      only) - the oracle the other variants are judged against.
+
+    Predicted observations and innovations always use the current estimate; only the Jacobians
+    move.
     """
 
     motion: AbstractMotionModel
@@ -97,6 +154,9 @@ class EKFSLAM(AbstractFilter):
     gate_new: float = eqx.field(static=True)
     heading_sensor: bool = eqx.field(static=True)
     heading_std: float = eqx.field(static=True)
+    linearization: Literal["standard", "fej", "ideal"] = eqx.field(static=True)
+    iterations: int = eqx.field(static=True)
+    truth: IdealTruth | None
 
     def __init__(
         self,
@@ -111,6 +171,9 @@ class EKFSLAM(AbstractFilter):
         gate_new: float = 25.0,
         heading_sensor: bool = False,
         heading_std: float = math.radians(0.01),
+        linearization: Literal["standard", "fej", "ideal"] = "standard",
+        iterations: int = 1,
+        truth: IdealTruth | None = None,
     ):
         """**Arguments:**
 
@@ -127,6 +190,11 @@ class EKFSLAM(AbstractFilter):
         - `gate_accept`, `gate_new`: NIS gates: associate if NIS < `gate_accept`; a new landmark
           only if the smallest NIS exceeds `gate_new`; discard in between.
         - `heading_sensor`: also fuse the measurements' `heading` each epoch (std `heading_std`).
+        - `linearization`: where the Jacobians are evaluated: ``"standard"`` (the current
+          estimate), ``"fej"`` (first estimates) or ``"ideal"`` (the truth, needs `truth`).
+        - `iterations`: measurement-update iterations (``> 1``: iterated EKF; only with the
+          standard linearisation, the others fix their linearisation points).
+        - `truth`: an `IdealTruth` (only for ``linearization="ideal"``).
         """
         if int(capacity) != capacity or capacity < 1:
             raise ValueError(f"EKFSLAM: capacity must be a positive integer, got {capacity!r}")
@@ -139,6 +207,21 @@ class EKFSLAM(AbstractFilter):
             )
         if not heading_std > 0:
             raise ValueError(f"EKFSLAM: heading_std must be > 0, got {heading_std}")
+        _check_choice("linearization", linearization, ("standard", "fej", "ideal"))
+        if int(iterations) != iterations or iterations < 1:
+            raise ValueError(f"EKFSLAM: iterations must be a positive integer, got {iterations!r}")
+        if iterations > 1 and linearization != "standard":
+            raise ValueError(
+                f"EKFSLAM: iterations > 1 re-linearises at each iterate, which "
+                f"linearization={linearization!r} does not do (it fixes the Jacobians)"
+            )
+        if (linearization == "ideal") != (truth is not None):
+            raise ValueError(
+                "EKFSLAM: linearization='ideal' needs truth=IdealTruth(...) (and only it takes "
+                "one); EKFSLAM.from_scenario(scenario, linearization='ideal') fills it in"
+            )
+        if truth is not None and not isinstance(truth, IdealTruth):
+            raise TypeError(f"EKFSLAM: truth must be an IdealTruth, got {type(truth).__name__}")
         self.motion = motion
         self.sensor = sensor
         self.capacity = int(capacity)
@@ -149,13 +232,19 @@ class EKFSLAM(AbstractFilter):
         self.gate_new = float(gate_new)
         self.heading_sensor = bool(heading_sensor)
         self.heading_std = float(heading_std)
+        self.linearization = linearization
+        self.iterations = int(iterations)
+        self.truth = truth
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, capacity: int | None = None, **kwargs) -> EKFSLAM:
         """The filter the reference simulator runs on `scenario` (its vehicle, sensor and gates);
         capacity defaults to the number of landmarks (known association) or twice that (nearest
-        neighbour, which may map spurious landmarks)."""
+        neighbour, which may map spurious landmarks). ``linearization="ideal"`` takes the truth
+        from the scenario (`IdealTruth.from_scenario`)."""
         p = scenario.params
+        if kwargs.get("linearization") == "ideal":
+            kwargs.setdefault("truth", IdealTruth.from_scenario(scenario))
         kwargs.setdefault("gate_accept", p["gate_accept"])
         kwargs.setdefault("gate_new", p["gate_new"])
         kwargs.setdefault("heading_std", math.radians(p["sigma_heading_deg"]))
@@ -171,6 +260,13 @@ class EKFSLAM(AbstractFilter):
         pose = jnp.asarray(pose, dtype=float)
         mean = jnp.zeros(n, pose.dtype).at[:3].set(pose)
         cov = jnp.zeros((n, n), pose.dtype).at[:3, :3].set(jnp.asarray(pose_cov, pose.dtype))
+        lin = None
+        if self.linearization != "standard":
+            lin = Linearization(
+                pose=pose,
+                landmarks=jnp.zeros((self.capacity, 2), pose.dtype),
+                step=jnp.zeros((), jnp.int32),
+            )
         return EKFState(
             mean=mean,
             cov=cov,
@@ -178,31 +274,74 @@ class EKFSLAM(AbstractFilter):
             slot_id=jnp.full(self.capacity, -1, jnp.int32),
             dropped=jnp.zeros((), jnp.int32),
             bad_data=jnp.zeros((), bool),
+            lin=lin,
         )
+
+    def check_data(self, data):
+        if self.truth is not None:
+            K, S = data.dt.shape
+            T = self.truth.poses.shape[0]
+            if T < K * S + 1:
+                raise ValueError(
+                    f"EKFSLAM(linearization='ideal'): the truth holds {T} poses but {K} epochs of "
+                    f"{S} steps need {K * S + 1} (one per control step plus the start)"
+                )
 
     def predict(self, state, params, controls, dt, *, key=None):
         Q = params.Q.astype(state.mean.dtype)
-        motion = self.motion
-
-        def step(carry, inp):
-            xv, Pvv, Phi = carry
-            u, h = inp
-            Fx, Fu = motion.jacobians(xv, u, h)
-            xv = motion(xv, u, h)
-            Pvv = Fx @ Pvv @ Fx.T + Fu @ Q @ Fu.T
-            return (xv, Pvv, Fx @ Phi), None
-
         P = state.cov
-        eye = jnp.eye(3, dtype=P.dtype)
-        (xv, Pvv, Phi), _ = jax.lax.scan(step, (state.mean[:3], P[:3, :3], eye), (controls, dt))
+        (xv, Pvv, Phi), lin = self._propagate(state, Q, controls, dt)
         Pvm = Phi @ P[:3, 3:]  # the S steps folded into one O(n) update of the cross-covariance
         P = P.at[:3, :3].set(symmetrize(Pvv)).at[:3, 3:].set(Pvm).at[3:, :3].set(Pvm.T)
         bad = ~jnp.all(jnp.isfinite(controls)) | ~jnp.all(jnp.isfinite(dt)) | jnp.any(dt < 0)
         return eqx.tree_at(
-            lambda s: (s.mean, s.cov, s.bad_data),
+            lambda s: (s.mean, s.cov, s.bad_data, s.lin),
             state,
-            (state.mean.at[:3].set(xv), P, state.bad_data | bad),
+            (state.mean.at[:3].set(xv), P, state.bad_data | bad, lin),
+            is_leaf=lambda x: x is None,
         )
+
+    def transition_jacobian(self, state, controls, dt):
+        """The vehicle transition Jacobian ``Phi`` of one epoch's ``S`` steps (the product of
+        the steps' ``F_x``, at this variant's linearisation points) that `predict` applies:
+        the full-state transition is ``blockdiag(Phi, I)``."""
+        Q = jnp.zeros((controls.shape[-1],) * 2, state.mean.dtype)
+        (_, _, Phi), _ = self._propagate(state, Q, controls, dt)
+        return Phi
+
+    def _propagate(self, state, Q, controls, dt):
+        """Scan the epoch's steps: the new pose, ``P_vv``, the composed ``Phi`` and the new
+        linearisation points."""
+        motion = self.motion
+        variant = self.linearization
+        lin = state.lin
+        truth = self.truth
+
+        def step(carry, inp):
+            xv, Pvv, Phi, anchor, k = carry
+            u, h = inp
+            xn = motion(xv, u, h)
+            if variant == "standard":
+                Fx, Fu = motion.jacobians(xv, u, h)
+            elif variant == "fej":  # from the first estimate of this pose to that of the next
+                _, Fu = motion.jacobians(xv, u, h)
+                Fx = motion.transition_jacobian(anchor, xn)
+            else:  # ideal: the true poses the step connects
+                x_true = truth.poses[k]
+                _, Fu = motion.jacobians(x_true, u, h)
+                Fx = motion.transition_jacobian(x_true, truth.poses[k + 1])
+            Pvv = Fx @ Pvv @ Fx.T + Fu @ Q @ Fu.T
+            return (xn, Pvv, Fx @ Phi, xn, k + 1), None
+
+        P = state.cov
+        eye = jnp.eye(3, dtype=P.dtype)
+        anchor = state.mean[:3] if lin is None else lin.pose
+        k0 = jnp.zeros((), jnp.int32) if lin is None else lin.step
+        init = (state.mean[:3], P[:3, :3], eye, anchor, k0)
+        (xv, Pvv, Phi, _, k), _ = jax.lax.scan(step, init, (controls, dt))
+        if lin is not None:  # x_{k+1|k} is the first estimate of the new pose
+            lin = Linearization(pose=xv, landmarks=lin.landmarks, step=k)
+        return (xv, Pvv, Phi), lin
 
     def update(self, state, params, meas, *, key=None):
         R = params.R.astype(state.mean.dtype)
@@ -214,7 +353,8 @@ class EKFSLAM(AbstractFilter):
             state = self._update_heading(state, meas.heading)
 
         # 1. Associate at the predicted state.
-        zhat, Hv, Hf = self._predict_observations(state.mean)
+        points = self._jacobian_points(state)
+        zhat, Hv, Hf = self._predict_observations(state.mean, points)
         S = self._innovation_covariances(state.cov, Hv, Hf, R)
         nis_all, nd_all = individual_compatibility(self.sensor, z, zhat, S)
         if self.association == "jcbb":  # joint compatibility; discrete, as nearest neighbour
@@ -254,13 +394,17 @@ class EKFSLAM(AbstractFilter):
 
         # 2. Update with the associated observations.
         if self.update_mode == "batch":
-            mean, cov, loglik, white = self._joint_update(state.mean, state.cov, jsafe, z, upd, R)
+            mean, cov, loglik, white = self._joint_update(
+                state.mean, state.cov, jsafe, z, upd, R, points
+            )
         else:
 
             def seq(carry, inp):
                 mean, cov, ll = carry
                 jm, zm, um = inp
-                mean, cov, l1, w1 = self._joint_update(mean, cov, jm[None], zm[None], um[None], R)
+                mean, cov, l1, w1 = self._joint_update(
+                    mean, cov, jm[None], zm[None], um[None], R, points
+                )
                 return (mean, cov, ll + l1), w1[0]
 
             zero = jnp.zeros((), state.mean.dtype)
@@ -273,7 +417,7 @@ class EKFSLAM(AbstractFilter):
         # Known ids outside the capacity are dropped observations too: count them.
         n_out = jnp.sum(assoc == DROPPED).astype(state.dropped.dtype)
         state = eqx.tree_at(lambda s_: s_.dropped, state, state.dropped + n_out)
-        state, assoc = self._augment(state, z, assoc, meas.ids, R)
+        state, assoc = self._augment(state, z, assoc, meas.ids, R, points)
         info = EKFInfo(nis=nis, assoc=assoc, expected=expected, loglik=loglik, whitened=white)
         return state, info
 
@@ -295,16 +439,44 @@ class EKFSLAM(AbstractFilter):
         return RESULTS.where(state.bad_data, RESULTS.invalid_data, r)
 
     # -- kernels ------------------------------------------------------------------------------
-    def _predict_observations(self, mean):
+    def observation_jacobians(self, state):
+        """``(H_v, H_f)`` ``(N, 2, 3)``, ``(N, 2, 2)`` of every landmark slot at this variant's
+        linearisation points, as the next `update` uses them (before its heading update)."""
+        _, Hv, Hf = self._predict_observations(state.mean, self._jacobian_points(state))
+        return Hv, Hf
+
+    def _jacobian_points(self, state):
+        """Where the observation Jacobians are evaluated: ``None`` (the current estimate,
+        standard EKF and IEKF), or ``(pose (3,), landmarks (N, 2))``: the first estimates
+        (FEJ) or the truth (ideal; a slot with no true id falls back to its estimate)."""
+        if self.linearization == "standard":
+            return None
+        lin = state.lin
+        if self.linearization == "fej":
+            return lin.pose, lin.landmarks
+        truth = self.truth
+        est = state.mean[3:].reshape(self.capacity, 2)
+        ids = state.slot_id
+        L = truth.landmarks.shape[0]
+        known = (ids >= 0) & (ids < L)
+        lm = jnp.where(known[:, None], truth.landmarks[jnp.clip(ids, 0, L - 1)], est)
+        return truth.poses[lin.step], lm
+
+    def _predict_observations(self, mean, points=None):
+        """Predicted observations of every slot at `mean`, Jacobians at `points`."""
         xv = mean[:3]
         m = mean[3:].reshape(self.capacity, 2)
         sensor = self.sensor
+        if points is None:
 
-        def one(lm):
-            Hv, Hf = sensor.jacobians(xv, lm)
-            return sensor(xv, lm), Hv, Hf
+            def one(lm):
+                Hv, Hf = sensor.jacobians(xv, lm)
+                return sensor(xv, lm), Hv, Hf
 
-        return jax.vmap(one)(m)
+            return jax.vmap(one)(m)
+        x_lin, m_lin = points
+        Hv, Hf = jax.vmap(sensor.jacobians, (None, 0))(x_lin, m_lin)
+        return jax.vmap(sensor, (None, 0))(xv, m), Hv, Hf
 
     def _innovation_covariances(self, P, Hv, Hf, R):
         """``S_j = H_j P H_j^T + R`` for every slot ``j`` (O(N))."""
@@ -317,63 +489,91 @@ class EKFSLAM(AbstractFilter):
         S = Hv @ Pvv @ jnp.swapaxes(Hv, -1, -2) + cross + jnp.swapaxes(cross, -1, -2)
         return symmetrize(S + Hf @ Pff @ jnp.swapaxes(Hf, -1, -2) + R)
 
-    def _joint_update(self, mean, cov, slots, z, upd, R):
-        """One EKF update with ``k`` observations of the landmarks in ``slots`` where ``upd``,
-        linearised at ``mean``; rows with ``upd == False`` are exact no-ops. Returns the new
-        mean and covariance, ``log N(nu; 0, S)`` and the whitened innovations ``(k, 2)``.
+    def _joint_update(self, mean, cov, slots, z, upd, R, points=None):
+        """One EKF update with ``k`` observations of the landmarks in ``slots`` where ``upd``;
+        rows with ``upd == False`` are exact no-ops. Returns the new mean and covariance,
+        ``log N(nu; 0, S)`` and the whitened innovations ``(k, 2)``.
 
-        ``H`` is never formed: ``P H^T`` gathers the vehicle columns and each observed
-        landmark's two columns (O(n k)); the covariance update is the rank-``2k`` downdate.
+        The Jacobians are taken at `points` (FEJ, ideal) or at the estimate; with
+        ``iterations > 1`` the update is iterated (Gauss-Newton): at iterate ``x_i`` the
+        innovation is ``z - h(x_i) - H_i (x - x_i)`` and ``x_{i+1} = x + K_i nu_i``, the
+        covariance from the last linearisation. ``H`` is never formed: ``P H^T`` gathers the
+        vehicle columns and each observed landmark's two columns (O(n k)); the covariance
+        update is the rank-``2k`` downdate.
         """
         k = slots.shape[0]
         n = mean.shape[0]
         dtype = mean.dtype
-        xv = mean[:3]
-        lm = mean[3:].reshape(self.capacity, 2)[slots]
         sensor = self.sensor
-        zhat = jax.vmap(sensor, (None, 0))(xv, lm)
-        Hv, Hf = jax.vmap(sensor.jacobians, (None, 0))(xv, lm)
         mask = upd[:, None, None]
-        Hv = jnp.where(mask, Hv, 0.0)
-        Hf = jnp.where(mask, Hf, 0.0)
-        nu = jnp.where(upd[:, None], sensor.residual(z, zhat), 0.0)
         cols = 3 + 2 * slots[:, None] + jnp.arange(2)  # (k, 2)
+        eye2 = jnp.eye(2, dtype=dtype)
+        Rk = jnp.where(mask, R, eye2)  # unit blocks keep unused rows out of S and the likelihood
+        R_blocks = jsl.block_diag(*Rk) if k > 1 else Rk[0]
 
-        def times_Ht(A):  # A H^T for A (r, n) -> (r, k, 2)
+        def times_Ht(A, Hv, Hf):  # A H^T for A (r, n) -> (r, k, 2)
             return jnp.einsum("ra,mba->rmb", A[:, :3], Hv) + jnp.einsum(
                 "rma,mba->rmb", A[:, cols], Hf
             )
 
-        PHt = times_Ht(cov)  # (n, k, 2)
-        HPHt = jnp.einsum("mab,bkc->makc", Hv, PHt[:3]) + jnp.einsum(
-            "mab,mbkc->makc", Hf, PHt[cols]
-        )
-        eye2 = jnp.eye(2, dtype=dtype)
-        Rk = jnp.where(mask, R, eye2)  # unit blocks keep unused rows out of S and the likelihood
-        S = (
-            HPHt.reshape(2 * k, 2 * k) + jsl.block_diag(*Rk)
-            if k > 1
-            else HPHt.reshape(2, 2) + Rk[0]
-        )
-        S = symmetrize(S)
-        L = jnp.linalg.cholesky(S)
-        PHt = PHt.reshape(n, 2 * k)
-        W1 = jsl.solve_triangular(L, PHt.T, lower=True).T  # P H^T L^-T
-        v = jsl.solve_triangular(L, nu.reshape(-1), lower=True)
-        mean = mean + W1 @ v
-        mean = mean.at[2].set(wrap_angle(mean[2]))
+        def linearize(point):
+            """Jacobians, ``P H^T``, the Cholesky factor of ``S`` and the whitened gain and
+            innovation, linearised at the full state vector `point`."""
+            xv = point[:3]
+            lm = point[3:].reshape(self.capacity, 2)[slots]
+            zhat = jax.vmap(sensor, (None, 0))(xv, lm)
+            if points is None:
+                Hv, Hf = jax.vmap(sensor.jacobians, (None, 0))(xv, lm)
+            else:
+                Hv, Hf = jax.vmap(sensor.jacobians, (None, 0))(points[0], points[1][slots])
+            Hv = jnp.where(mask, Hv, 0.0)
+            Hf = jnp.where(mask, Hf, 0.0)
+            nu = sensor.residual(z, zhat)
+            if self.iterations > 1:  # z - h(x_i) - H_i (x - x_i); zero at the first iterate
+                dx = (mean - point).at[2].set(wrap_angle(mean[2] - point[2]))
+                nu = (
+                    nu
+                    - jnp.einsum("mab,b->ma", Hv, dx[:3])
+                    - jnp.einsum("mab,mb->ma", Hf, dx[cols])
+                )
+            nu = jnp.where(upd[:, None], nu, 0.0)
+            PHt = times_Ht(cov, Hv, Hf)  # (n, k, 2)
+            HPHt = jnp.einsum("mab,bkc->makc", Hv, PHt[:3]) + jnp.einsum(
+                "mab,mbkc->makc", Hf, PHt[cols]
+            )
+            S = symmetrize(HPHt.reshape(2 * k, 2 * k) + R_blocks)
+            L = jnp.linalg.cholesky(S)
+            PHt = PHt.reshape(n, 2 * k)
+            W1 = jsl.solve_triangular(L, PHt.T, lower=True).T  # P H^T L^-T
+            v = jsl.solve_triangular(L, nu.reshape(-1), lower=True)
+            return Hv, Hf, PHt, L, W1, v
+
+        def corrected(W1, v):
+            new = mean + W1 @ v
+            return new.at[2].set(wrap_angle(new[2]))
+
+        point = mean
+        if self.iterations > 1:
+
+            def iterate(_, point):
+                *_, W1, v = linearize(point)
+                return corrected(W1, v)
+
+            point = jax.lax.fori_loop(0, self.iterations - 1, iterate, point)
+        Hv, Hf, PHt, L, W1, v = linearize(point)
+        new_mean = corrected(W1, v)
         if self.form == "cholesky":
             cov = cov - W1 @ W1.T
         else:  # Joseph: (I - K H) P (I - K H)^T + K R K^T, without forming I - K H
             K = jsl.solve_triangular(L, W1.T, lower=True, trans="T").T  # P H^T S^-1
             A = cov - K @ PHt.T
-            AHt = times_Ht(A).reshape(n, 2 * k)
+            AHt = times_Ht(A, Hv, Hf).reshape(n, 2 * k)
             Rblk = jsl.block_diag(*jnp.where(mask, R, 0.0)) if k > 1 else jnp.where(mask[0], R, 0.0)
             cov = A - AHt @ K.T + K @ Rblk @ K.T
         cov = symmetrize(cov)
         num = jnp.sum(upd).astype(dtype)
         loglik = -0.5 * (v @ v + 2 * jnp.sum(jnp.log(jnp.diagonal(L))) + 2 * num * _LOG_2PI)
-        return mean, cov, loglik, v.reshape(k, 2)
+        return new_mean, cov, loglik, v.reshape(k, 2)
 
     def _update_heading(self, state, heading):
         P = state.cov
@@ -386,13 +586,14 @@ class EKFSLAM(AbstractFilter):
         cov = symmetrize(P - jnp.outer(p, p) / s)
         return eqx.tree_at(lambda s_: (s_.mean, s_.cov), state, (mean, cov))
 
-    def _augment(self, state, z, assoc, ids, R):
+    def _augment(self, state, z, assoc, ids, R, points=None):
         N = self.capacity
         sensor = self.sensor
         known = self.association == "known"
+        truth = self.truth
 
         def one(carry, inp):
-            mean, cov, active, slot_id, dropped = carry
+            mean, cov, active, slot_id, dropped, first = carry
             zm, am, idm = inp
             new = am == NEW
             s = (jnp.where(idm < N, idm, N) if known else jnp.sum(active)).astype(jnp.int32)
@@ -402,6 +603,18 @@ class EKFSLAM(AbstractFilter):
             r0 = jnp.int32(3) + 2 * s
             xv = mean[:3]
             Gv, Gz = sensor.inverse_jacobians(xv, zm)
+            m_new = sensor.inverse(xv, zm)
+            if points is not None:
+                # The landmark is carried rigidly with the pose: G_v = [I, J (m - p)], taken
+                # between the pose's and the landmark's first estimates (FEJ) or true values.
+                m_lin = m_new
+                if truth is not None:
+                    L = truth.landmarks.shape[0]
+                    m_lin = jnp.where(
+                        (idm >= 0) & (idm < L), truth.landmarks[jnp.clip(idm, 0, L - 1)], m_new
+                    )
+                Gv = rigid_jacobian(points[0], m_lin)[:2]
+                first = first.at[s].set(jnp.where(do, m_new, first[s]))
             rows = Gv @ cov[:3, :]  # P_fv and P_fm: full correlations
             Pff = Gv @ cov[:3, :3] @ Gv.T + Gz @ R @ Gz.T
             rows = jax.lax.dynamic_update_slice(rows, symmetrize(Pff), (jnp.int32(0), r0))
@@ -410,18 +623,24 @@ class EKFSLAM(AbstractFilter):
             )
             cov = jax.lax.dynamic_update_slice(cov, rows, (r0, jnp.int32(0)))
             cov = jax.lax.dynamic_update_slice(cov, rows.T, (jnp.int32(0), r0))
-            lm = jnp.where(do, sensor.inverse(xv, zm), jax.lax.dynamic_slice(mean, (r0,), (2,)))
+            lm = jnp.where(do, m_new, jax.lax.dynamic_slice(mean, (r0,), (2,)))
             mean = jax.lax.dynamic_update_slice(mean, lm, (r0,))
             active = active.at[s].set(active[s] | do)
             slot_id = slot_id.at[s].set(jnp.where(do, idm, slot_id[s]))
             out = jnp.where(do, s, jnp.where(new, DROPPED, am))
-            return (mean, cov, active, slot_id, dropped + (new & ~fits)), out
+            return (mean, cov, active, slot_id, dropped + (new & ~fits), first), out
 
-        carry = (state.mean, state.cov, state.active, state.slot_id, state.dropped)
-        (mean, cov, active, slot_id, dropped), assoc_out = jax.lax.scan(one, carry, (z, assoc, ids))
+        lin = state.lin
+        first = jnp.zeros((N, 2), state.mean.dtype) if lin is None else lin.landmarks
+        carry = (state.mean, state.cov, state.active, state.slot_id, state.dropped, first)
+        (mean, cov, active, slot_id, dropped, first), assoc_out = jax.lax.scan(
+            one, carry, (z, assoc, ids)
+        )
         # Report augmented observations as NEW (not as the slot they created).
         assoc = jnp.where(assoc == NEW, jnp.where(assoc_out == DROPPED, DROPPED, NEW), assoc)
-        state = EKFState(mean, cov, active, slot_id, dropped, state.bad_data)
+        if lin is not None:
+            lin = Linearization(pose=lin.pose, landmarks=first, step=lin.step)
+        state = EKFState(mean, cov, active, slot_id, dropped, state.bad_data, lin)
         return state, assoc
 
 

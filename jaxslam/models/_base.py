@@ -40,6 +40,36 @@ class AbstractMotionModel(eqx.Module):
         """Jacobians ``(F_x, F_u)`` of the step w.r.t. pose and control (autodiff by default)."""
         return jax.jacfwd(self.__call__, argnums=(0, 1))(pose, control, dt)
 
+    def transition_jacobian(
+        self, pose: Float[Array, 3], next_pose: Float[Array, 3]
+    ) -> Float[Array, "3 3"]:
+        """``F_x`` written in terms of the two poses a step connects.
+
+        A planar vehicle model moves the vehicle rigidly in its own frame (``f(T x) = T f(x)``
+        for every rigid motion ``T`` of the plane), so ``F_x = [[I, J (p' - p)], [0, 1]]`` with
+        ``J`` the 90-degree rotation: at ``next_pose = f(pose, u, dt)`` this *is*
+        `jacobians` ``[0]`` (the test suite checks it for every shipped model). FEJ and ideal
+        EKFs evaluate it at other pairs of poses (first estimates, the truth), which keeps the
+        linearised system's unobservable heading direction (Huang, Mourikis & Roumeliotis 2008).
+        A model that is not rigid-body equivariant must override this.
+        """
+        return rigid_jacobian(pose, next_pose)
+
+
+def rigid_jacobian(pose: Float[Array, 3], point: Float[Array, " 2+"]) -> Float[Array, "3 3"]:
+    """``[[1, 0, -(b_y - a_y)], [0, 1, b_x - a_x], [0, 0, 1]]`` for ``a = pose``, ``b = point``:
+    the Jacobian w.r.t. ``pose`` of a point carried rigidly with the vehicle, expressed through
+    where the point is (rows 0-1), plus the heading row."""
+    d = point[:2] - pose[:2]
+    zero, one = jnp.zeros_like(d[0]), jnp.ones_like(d[0])
+    return jnp.stack(
+        [
+            jnp.stack([one, zero, -d[1]]),
+            jnp.stack([zero, one, d[0]]),
+            jnp.stack([zero, zero, one]),
+        ]
+    )
+
 
 class AbstractObservationModel(eqx.Module):
     """A landmark observation model ``z = h(pose, landmark)`` with its inverse."""
