@@ -7,6 +7,7 @@ The library never changes JAX's configuration: enable float64 yourself
 from . import (
     data as data,
     filters as filters,
+    io as io,
     metrics as metrics,
     models as models,
     replay as replay,
