@@ -355,3 +355,20 @@ def test_jcbb_association_in_the_filter_is_correct(webmap):
     decided = valid & (assoc != js.filters.DISCARDED)
     assert decided.sum() > 100
     assert np.mean(assoc[decided] == expected[decided]) > 0.995
+
+
+@pytest.mark.parametrize("association, form", [("nn", "cholesky"), ("known", "joseph")])
+def test_covariance_stays_symmetric_without_a_symmetrising_pass(webmap, association, form):
+    """The fast path never symmetrises P (one pass over P per epoch); its downdate, prediction
+    and augmentation must keep P symmetric by construction over a long run."""
+    ekf = js.EKFSLAM.from_scenario(webmap, association=association, form=form)
+    data = js.simulate(jr.key(5), webmap)
+    m = jax.tree.map(lambda a: a[:600], data.measurements)
+    tr = js.run_filter(
+        ekf,
+        webmap.noise(),
+        m,
+        saveat=js.SaveAt(fn=lambda f, s, i: jnp.max(jnp.abs(s.cov - s.cov.T)) / jnp.max(s.cov)),
+    )
+    assert int(tr.final_state.active.sum()) > 10
+    assert float(jnp.max(tr.extra)) <= 1e-15

@@ -28,6 +28,9 @@ from ._base import AbstractFilter
 from ._jcbb import jcbb
 
 _LOG_2PI = math.log(2 * math.pi)
+# Up to this rank the covariance downdate is written as a sum of outer products, which XLA fuses
+# into one pass over P; above it a matrix product is cheaper.
+_UNROLL_DOWNDATE = 8
 
 
 class Linearization(eqx.Module):
@@ -120,7 +123,8 @@ class EKFSLAM(AbstractFilter):
     into a single update of the cross-covariance. The measurement update associates (known ids or
     nearest neighbour with the reference gates), updates with all associated observations in one
     batch (default) or one at a time, then augments new landmarks with full correlations. The
-    update is in Cholesky form (default) or Joseph form and keeps ``P`` symmetric.
+    update is in Cholesky form (default; the downdate ``P - W W^T`` is written so that it is
+    symmetric by construction, with no extra pass over ``P``) or Joseph form (symmetrised).
 
     Everything is differentiable (reverse and forward mode) w.r.t. the noise parameters, the
     models' array fields and the data; degenerate branches (an unused landmark slot at the
@@ -292,7 +296,8 @@ class EKFSLAM(AbstractFilter):
         P = state.cov
         (xv, Pvv, Phi), lin = self._propagate(state, Q, controls, dt)
         Pvm = Phi @ P[:3, 3:]  # the S steps folded into one O(n) update of the cross-covariance
-        P = P.at[:3, :3].set(symmetrize(Pvv)).at[:3, 3:].set(Pvm).at[3:, :3].set(Pvm.T)
+        top = jnp.concatenate([symmetrize(Pvv), Pvm], axis=1)  # rows 0-2 of the new P
+        P = P.at[:3, :].set(top).at[:, :3].set(top.T)
         bad = ~jnp.all(jnp.isfinite(controls)) | ~jnp.all(jnp.isfinite(dt)) | jnp.any(dt < 0)
         return eqx.tree_at(
             lambda s: (s.mean, s.cov, s.bad_data, s.lin),
@@ -563,14 +568,17 @@ class EKFSLAM(AbstractFilter):
         Hv, Hf, PHt, L, W1, v = linearize(point)
         new_mean = corrected(W1, v)
         if self.form == "cholesky":
-            cov = cov - W1 @ W1.T
+            if 2 * k <= _UNROLL_DOWNDATE:  # one elementwise pass over P instead of a GEMM + pass
+                for c in range(2 * k):
+                    cov = cov - W1[:, c, None] * W1[None, :, c]
+            else:  # a GEMM need not round (i, j) and (j, i) alike
+                cov = cov - symmetrize(W1 @ W1.T)
         else:  # Joseph: (I - K H) P (I - K H)^T + K R K^T, without forming I - K H
             K = jsl.solve_triangular(L, W1.T, lower=True, trans="T").T  # P H^T S^-1
             A = cov - K @ PHt.T
             AHt = times_Ht(A, Hv, Hf).reshape(n, 2 * k)
             Rblk = jsl.block_diag(*jnp.where(mask, R, 0.0)) if k > 1 else jnp.where(mask[0], R, 0.0)
-            cov = A - AHt @ K.T + K @ Rblk @ K.T
-        cov = symmetrize(cov)
+            cov = symmetrize(A - AHt @ K.T + K @ Rblk @ K.T)
         num = jnp.sum(upd).astype(dtype)
         loglik = -0.5 * (v @ v + 2 * jnp.sum(jnp.log(jnp.diagonal(L))) + 2 * num * _LOG_2PI)
         return new_mean, cov, loglik, v.reshape(k, 2)
@@ -583,63 +591,72 @@ class EKFSLAM(AbstractFilter):
         nu = wrap_angle(heading - state.mean[2])
         mean = state.mean + p * (nu / s)
         mean = mean.at[2].set(wrap_angle(mean[2]))
-        cov = symmetrize(P - jnp.outer(p, p) / s)
+        cov = P - jnp.outer(p, p) / s  # exactly symmetric: p_i p_j = p_j p_i
         return eqx.tree_at(lambda s_: (s_.mean, s_.cov), state, (mean, cov))
 
     def _augment(self, state, z, assoc, ids, R, points=None):
+        """Add the observations marked `NEW` as landmarks, all at once, with full correlations.
+
+        All new landmarks hang off the same (updated) pose through independent observations:
+        landmark ``m`` gets the rows ``G_v,m P[:3, :]`` (its cross-covariance with the old state;
+        the columns of empty slots are zero), the blocks ``G_v,m P_vv G_v,l^T`` with the other
+        new landmarks and ``G_v,m P_vv G_v,m^T + G_z,m R G_z,m^T`` on the diagonal: the same as
+        adding them one after the other, written as three scatters of ``2M`` rows and columns
+        (O(M n), no copy of ``P`` per observation). Slots are filled in observation order
+        (known association: slot = id; a repeated new id in one scan is added once).
+        """
         N = self.capacity
+        n = state.mean.shape[0]
+        M = z.shape[0]
         sensor = self.sensor
-        known = self.association == "known"
         truth = self.truth
+        mean, cov = state.mean, state.cov
+        new = assoc == NEW
+        if self.association == "known":
+            earlier = jnp.tril(jnp.ones((M, M), bool), -1)
+            repeat = jnp.any(earlier & new[None, :] & (ids[:, None] == ids[None, :]), axis=1)
+            slot = jnp.where((ids >= 0) & (ids < N), ids, N)
+            first_of_id = ~repeat
+        else:
+            slot = jnp.sum(state.active) + jnp.cumsum(new) - 1
+            first_of_id = jnp.ones(M, bool)
+        fits = (slot >= 0) & (slot < N)
+        do = new & fits & first_of_id
+        slot = jnp.where(do, slot, N).astype(jnp.int32)  # N: out of bounds, dropped by scatters
 
-        def one(carry, inp):
-            mean, cov, active, slot_id, dropped, first = carry
-            zm, am, idm = inp
-            new = am == NEW
-            s = (jnp.where(idm < N, idm, N) if known else jnp.sum(active)).astype(jnp.int32)
-            fits = (s >= 0) & (s < N)
-            do = new & fits
-            s = jnp.clip(s, 0, N - 1)
-            r0 = jnp.int32(3) + 2 * s
-            xv = mean[:3]
-            Gv, Gz = sensor.inverse_jacobians(xv, zm)
-            m_new = sensor.inverse(xv, zm)
-            if points is not None:
-                # The landmark is carried rigidly with the pose: G_v = [I, J (m - p)], taken
-                # between the pose's and the landmark's first estimates (FEJ) or true values.
-                m_lin = m_new
-                if truth is not None:
-                    L = truth.landmarks.shape[0]
-                    m_lin = jnp.where(
-                        (idm >= 0) & (idm < L), truth.landmarks[jnp.clip(idm, 0, L - 1)], m_new
-                    )
-                Gv = rigid_jacobian(points[0], m_lin)[:2]
-                first = first.at[s].set(jnp.where(do, m_new, first[s]))
-            rows = Gv @ cov[:3, :]  # P_fv and P_fm: full correlations
-            Pff = Gv @ cov[:3, :3] @ Gv.T + Gz @ R @ Gz.T
-            rows = jax.lax.dynamic_update_slice(rows, symmetrize(Pff), (jnp.int32(0), r0))
-            rows = jnp.where(
-                do, rows, jax.lax.dynamic_slice(cov, (r0, jnp.int32(0)), (2, cov.shape[1]))
-            )
-            cov = jax.lax.dynamic_update_slice(cov, rows, (r0, jnp.int32(0)))
-            cov = jax.lax.dynamic_update_slice(cov, rows.T, (jnp.int32(0), r0))
-            lm = jnp.where(do, m_new, jax.lax.dynamic_slice(mean, (r0,), (2,)))
-            mean = jax.lax.dynamic_update_slice(mean, lm, (r0,))
-            active = active.at[s].set(active[s] | do)
-            slot_id = slot_id.at[s].set(jnp.where(do, idm, slot_id[s]))
-            out = jnp.where(do, s, jnp.where(new, DROPPED, am))
-            return (mean, cov, active, slot_id, dropped + (new & ~fits), first), out
-
+        xv = mean[:3]
+        m_new = jax.vmap(sensor.inverse, (None, 0))(xv, z)  # (M, 2)
+        Gv, Gz = jax.vmap(sensor.inverse_jacobians, (None, 0))(xv, z)
+        if points is not None:
+            # The landmark is carried rigidly with the pose: G_v = [I, J (m - p)], taken between
+            # the pose's and the landmark's first estimates (FEJ) or true values (ideal).
+            m_lin = m_new
+            if truth is not None:
+                L = truth.landmarks.shape[0]
+                known = (ids >= 0) & (ids < L)
+                m_lin = jnp.where(known[:, None], truth.landmarks[jnp.clip(ids, 0, L - 1)], m_new)
+            Gv = jax.vmap(lambda m: rigid_jacobian(points[0], m)[:2])(m_lin)
+        Gv = jnp.where(do[:, None, None], Gv, 0.0)
+        Gz = jnp.where(do[:, None, None], Gz, 0.0)
+        rows = jnp.einsum("mab,bn->man", Gv, cov[:3, :]).reshape(2 * M, n)
+        GvPvv = jnp.einsum("mab,bc->mac", Gv, cov[:3, :3])
+        D = jnp.einsum("mac,ldc->mald", GvPvv, Gv)  # (M, 2, M, 2)
+        GzRGz = jnp.einsum("mab,bc,mdc->mad", Gz, R, Gz)
+        D = D + jnp.einsum("mad,ml->mald", GzRGz, jnp.eye(M, dtype=D.dtype))
+        D = symmetrize(D.reshape(2 * M, 2 * M))
+        idx = (3 + 2 * slot[:, None] + jnp.arange(2)).reshape(-1)  # >= n where not added
+        rows = rows.at[:, idx].add(D, mode="drop")
+        cov = cov.at[idx, :].set(rows, mode="drop").at[:, idx].set(rows.T, mode="drop")
+        mean = mean.at[idx].set(m_new.reshape(-1), mode="drop")
+        active = state.active.at[slot].set(True, mode="drop")
+        slot_id = state.slot_id.at[slot].set(ids, mode="drop")
+        dropped = state.dropped + jnp.sum(new & ~fits).astype(state.dropped.dtype)
         lin = state.lin
-        first = jnp.zeros((N, 2), state.mean.dtype) if lin is None else lin.landmarks
-        carry = (state.mean, state.cov, state.active, state.slot_id, state.dropped, first)
-        (mean, cov, active, slot_id, dropped, first), assoc_out = jax.lax.scan(
-            one, carry, (z, assoc, ids)
-        )
-        # Report augmented observations as NEW (not as the slot they created).
-        assoc = jnp.where(assoc == NEW, jnp.where(assoc_out == DROPPED, DROPPED, NEW), assoc)
         if lin is not None:
+            first = lin.landmarks.at[slot].set(m_new, mode="drop")
             lin = Linearization(pose=lin.pose, landmarks=first, step=lin.step)
+        # Augmented observations stay reported as NEW; those refused for capacity as DROPPED.
+        assoc = jnp.where(new & ~fits, DROPPED, assoc)
         state = EKFState(mean, cov, active, slot_id, dropped, state.bad_data, lin)
         return state, assoc
 
