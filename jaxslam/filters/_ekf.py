@@ -28,9 +28,36 @@ from ._base import AbstractFilter
 from ._jcbb import jcbb
 
 _LOG_2PI = math.log(2 * math.pi)
-# Up to this rank the covariance downdate is written as a sum of outer products, which XLA fuses
-# into one pass over P; above it a matrix product is cheaper.
-_UNROLL_DOWNDATE = 8
+# The covariance downdate P - W W^T goes in blocks of this many observations (2x as many
+# columns of W), each a sum of outer products that XLA fuses into one elementwise pass over P.
+_DOWNDATE_BLOCK = 4
+
+
+def _outer_downdate(P, W):
+    """``P - W W^T`` as a sum of outer products: one fused pass, exactly symmetric (the products
+    ``w_i w_j`` and ``w_j w_i`` are the same number)."""
+    for c in range(W.shape[1]):
+        P = P - W[:, c, None] * W[None, :, c]
+    return P
+
+
+def _downdate(P, W, upd):
+    """``P - W W^T`` for the whitened gain ``W`` ``(n, 2k)`` of ``k`` observation slots, of
+    which those with ``upd == False`` have zero columns. Up to `_DOWNDATE_BLOCK` slots it is
+    one pass; above, the updated slots are moved to the front and each block of them is applied
+    only if it holds one (``lax.cond``: a long log whose scans hold a few observations in many
+    padded slots pays for the observations it has, not for the padding)."""
+    k = upd.shape[0]
+    if k <= _DOWNDATE_BLOCK:
+        return _outer_downdate(P, W)
+    order = jnp.argsort(~upd, stable=True)  # updated slots first
+    cols = (2 * order[:, None] + jnp.arange(2)).reshape(-1)
+    W, upd = W[:, cols], upd[order]
+    B = _DOWNDATE_BLOCK
+    for start in range(0, k, B):
+        Wb = W[:, 2 * start : 2 * min(start + B, k)]
+        P = jax.lax.cond(jnp.any(upd[start : start + B]), _outer_downdate, lambda P, W: P, P, Wb)
+    return P
 
 
 class Linearization(eqx.Module):
@@ -568,11 +595,7 @@ class EKFSLAM(AbstractFilter):
         Hv, Hf, PHt, L, W1, v = linearize(point)
         new_mean = corrected(W1, v)
         if self.form == "cholesky":
-            if 2 * k <= _UNROLL_DOWNDATE:  # one elementwise pass over P instead of a GEMM + pass
-                for c in range(2 * k):
-                    cov = cov - W1[:, c, None] * W1[None, :, c]
-            else:  # a GEMM need not round (i, j) and (j, i) alike
-                cov = cov - symmetrize(W1 @ W1.T)
+            cov = _downdate(cov, W1, upd)
         else:  # Joseph: (I - K H) P (I - K H)^T + K R K^T, without forming I - K H
             K = jsl.solve_triangular(L, W1.T, lower=True, trans="T").T  # P H^T S^-1
             A = cov - K @ PHt.T
