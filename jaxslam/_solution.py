@@ -29,3 +29,8 @@ def result_name(code: int) -> str:
         if int(item._value) == int(code):
             return name
     raise ValueError(f"unknown RESULTS code {code}")
+
+
+def result_message(code: int) -> str:
+    """The message of a `RESULTS` code read back from an array (``""`` for success)."""
+    return RESULTS[getattr(RESULTS, result_name(code))]

@@ -443,6 +443,10 @@ def cmd_filter(args) -> int:
 def cmd_tune(args) -> int:
     from .tuning import tune_job
 
+    if args.log is not None:
+        return _tune_log(args)
+    if args.seconds is not None:
+        raise SystemExit("jaxslam: error: --seconds goes with a LOG to tune on")
     scenario = _build_scenario(args)
     t0 = time.perf_counter()
     report = tune_job(
@@ -450,7 +454,8 @@ def cmd_tune(args) -> int:
         runs=args.runs,
         seed=args.seed,
         out_dir=args.out,
-        association=args.association,
+        association=args.association or "known",
+        capacity=args.capacity,
         start_factor=args.start_factor,
         fit_steering_bias=args.fit_steering_bias,
         fit_range_bias=args.fit_range_bias,
@@ -466,6 +471,37 @@ def cmd_tune(args) -> int:
         if k in report:
             print(f"  {k:>8}: {report[k]}")
     return 0
+
+
+def _tune_log(args) -> int:
+    from .replay import tune_log
+
+    if args.landmarks or args.waypoints or args.config or args.loops is not None:
+        raise SystemExit("jaxslam: error: scenario options do not apply when tuning on a log")
+    if args.loss != "nll" or args.fit_range_bias or args.fit_wheelbase:
+        raise SystemExit(
+            "jaxslam: error: on a log only --loss nll and --fit-steering-bias are available "
+            "(no ground truth)"
+        )
+    t0 = time.perf_counter()
+    r = tune_log(
+        args.log,
+        args.out,
+        seconds=args.seconds,
+        association=args.association or "nn",
+        capacity=args.capacity,
+        fit_steering_bias=args.fit_steering_bias,
+        solver=args.solver,
+        max_steps=args.max_steps,
+    )
+    print(f"tuned in {time.perf_counter() - t0:.1f} s -> {args.out}/log.json, tune.json")
+    for k in ("initial", "fitted"):
+        print(f"  {k:>8}: {r[k]}")
+    print(
+        f"  NIS per dof on the fitted segment: {r['nis_per_dof_before']:.3f} -> "
+        f"{r['nis_per_dof_after']:.3f}"
+    )
+    return 0 if r["success"] else 1
 
 
 def cmd_convert(args) -> int:
@@ -485,8 +521,16 @@ def cmd_replay(args) -> int:
         filter=args.filter,
         association=args.association,
         capacity=args.capacity,
+        gate_accept=args.gate_accept,
+        gate_new=args.gate_new,
+        update=args.update,
+        max_steps=args.max_steps,
+        min_range=args.min_range,
+        max_range=args.max_range,
         num_particles=args.particles,
         seed=args.seed,
+        plots=not args.no_plots,
+        config=args.config,
     )
     keys = ("seconds", "realtime_factor", "landmarks", "nis_mean", "ate_vs_groundtruth", "result")
     print(", ".join(f"{k} {s.get(k)}" for k in keys), f"-> {args.out}/")
@@ -537,11 +581,24 @@ def build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--seed", type=int, default=0, help="PRNG seed of particle filters")
     fi.add_argument("--out", default="est.npz")
     fi.set_defaults(func=cmd_filter)
-    tu = sub.add_parser("tune", help="fit noise (and model) parameters by gradient")
+    tu = sub.add_parser(
+        "tune",
+        help="fit noise (and model) parameters by gradient, on simulated runs or a log",
+        description="Without LOG: simulate runs of a scenario and fit from a wrong start. With "
+        "LOG (a log folder): fit the log's noise sigmas from its own values on the log and "
+        "write them as OUT/log.json (replay with --config OUT/log.json).",
+    )
+    tu.add_argument("log", nargs="?", help="a log folder to tune on (default: simulate)")
+    tu.add_argument("--seconds", type=float, help="LOG: fit on the first SECONDS of the log")
+    tu.add_argument("--capacity", type=int, help="LOG: landmark slots (default: the log's)")
     _scenario_args(tu)
     tu.add_argument("--runs", type=int, default=50)
     tu.add_argument("--seed", type=int, default=0)
-    tu.add_argument("--association", default="known", choices=["known", "nn"])
+    tu.add_argument(
+        "--association",
+        choices=["known", "nn"],
+        help="default: known for simulated runs, nn for a log",
+    )
     tu.add_argument("--start-factor", type=float, default=3.0, help="initial sigmas x this")
     tu.add_argument("--fit-steering-bias", action="store_true")
     tu.add_argument("--fit-range-bias", action="store_true")
@@ -567,6 +624,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--capacity", type=int)
     rp.add_argument("--particles", type=int, default=100)
     rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--update", default="batch", choices=["batch", "sequential"])
+    rp.add_argument("--gate-accept", type=float, help="NIS gate to associate (default: log's, 4)")
+    rp.add_argument("--gate-new", type=float, help="NIS gate for a new landmark (log's, 25)")
+    rp.add_argument("--max-steps", type=int, help="control steps per scan (default: the log's)")
+    rp.add_argument("--min-range", type=float, help="use only observations at least this far")
+    rp.add_argument("--max-range", type=float, help="use only observations at most this far")
+    rp.add_argument("--config", metavar="JSON", help="a log.json replacing the log's own")
+    rp.add_argument("--no-plots", action="store_true", help="skip map.png and nis.png")
     rp.add_argument("--out", default="replay_out")
     rp.set_defaults(func=cmd_replay)
     return p

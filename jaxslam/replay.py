@@ -105,54 +105,27 @@ def replay(
     - `num_particles`, `seed`: FastSLAM only.
     """
     import jax
-    import jax.numpy as jnp
-    import jax.random as jr
 
     from . import filters as F
-    from ._solution import RESULTS
-    from .data import Log, read_log
+    from ._solution import result_message
 
-    if not isinstance(log, Log):
-        log = read_log(log)
-    if filter not in FILTERS:
-        raise ValueError(f"replay: filter must be one of {FILTERS}, got {filter!r}")
-    if association not in ASSOCIATIONS:
-        raise ValueError(f"replay: association must be one of {ASSOCIATIONS}, got {association!r}")
-    if association == "known" and not log.has_ids:
-        raise ValueError(
-            "replay: association 'known' needs an `id` column in observations.csv "
-            f"({log.folder or 'the log'} has none)"
-        )
-    cfg = log.config
-    max_steps = _resolve(log, "max_steps", max_steps, None)
-    ep = log.epochs(max_steps=max_steps, min_range=min_range, max_range=max_range)
-    meas = ep.measurements
-    if capacity is None:
-        if association == "known":
-            need = int(max(int(np.max(np.asarray(meas.ids))) + 1, 1))  # slot = id
-            capacity = max(need, int(cfg.filter.get("capacity", need)))
-        else:
-            capacity = int(cfg.filter.get("capacity", 400))
-    ga = float(_resolve(log, "gate_accept", gate_accept, 4.0))
-    gn = float(_resolve(log, "gate_new", gate_new, 25.0))
-    motion, sensor = cfg.motion_model(), cfg.sensor()
-    params = cfg.noise() if noise is None else noise
-    kw = dict(association=association, gate_accept=ga, gate_new=gn)
-    if filter == "ekf":
-        filt = F.EKFSLAM(motion, sensor, capacity, update_mode=update, **kw)
-        key = None
-    else:
-        FastSLAM = getattr(F, "FastSLAM", None)
-        if FastSLAM is None:
-            try:
-                from .filters._fastslam import FastSLAM
-            except ImportError:
-                raise ValueError("replay: this jaxslam has no FastSLAM filter") from None
-        filt = FastSLAM(motion, sensor, capacity, num_particles=num_particles, version=2, **kw)
-        key = jr.key(seed)
-    dtype = meas.controls.dtype
-    pose0 = jnp.asarray(cfg.initial_pose, dtype)
-    cov0 = jnp.asarray(cfg.initial_cov, dtype)
+    log, filt, params, ep, key, pose0, cov0, st = _setup(
+        log,
+        filter=filter,
+        association=association,
+        capacity=capacity,
+        gate_accept=gate_accept,
+        gate_new=gate_new,
+        update=update,
+        max_steps=max_steps,
+        min_range=min_range,
+        max_range=max_range,
+        noise=noise,
+        num_particles=num_particles,
+        seed=seed,
+    )
+    meas, cfg, dtype = ep.measurements, log.config, ep.measurements.controls.dtype
+    capacity, ga, gn, max_steps = st["capacity"], st["gate_accept"], st["gate_new"], st["max_steps"]
     run = F.run_filter
     args = (filt, params, meas)
     kwargs = dict(init_pose=pose0, init_cov=cov0, key=key, throw=False)
@@ -200,13 +173,76 @@ def replay(
         map_cov=np.asarray(covs),
         map_active=np.asarray(active),
         map_ids=np.asarray(ids),
-        result=RESULTS[code] if code else "",
+        result=result_message(code),
         dropped_landmarks=dropped,
         compile_seconds=t1 - t0,
         seconds=t2 - t1,
         duration=float(ep.t[-1] - ep.t[0]) if len(ep.t) > 1 else 0.0,
         settings=settings,
     )
+
+
+def _setup(
+    log,
+    *,
+    filter,
+    association,
+    capacity,
+    gate_accept,
+    gate_new,
+    update,
+    max_steps,
+    min_range,
+    max_range,
+    noise,
+    num_particles,
+    seed,
+):
+    """The log, filter, noise, epochs, key, initial pose and covariance and the resolved
+    settings of a replay (shared by `replay` and `tune_log`)."""
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    from . import filters as F
+    from .data import Log, read_log
+
+    if not isinstance(log, Log):
+        log = read_log(log)
+    if filter not in FILTERS:
+        raise ValueError(f"replay: filter must be one of {FILTERS}, got {filter!r}")
+    if association not in ASSOCIATIONS:
+        raise ValueError(f"replay: association must be one of {ASSOCIATIONS}, got {association!r}")
+    if association == "known" and not log.has_ids:
+        raise ValueError(
+            "replay: association 'known' needs an `id` column in observations.csv "
+            f"({log.folder or 'the log'} has none)"
+        )
+    cfg = log.config
+    max_steps = _resolve(log, "max_steps", max_steps, None)
+    ep = log.epochs(max_steps=max_steps, min_range=min_range, max_range=max_range)
+    meas = ep.measurements
+    if capacity is None:
+        if association == "known":
+            need = int(max(int(np.max(np.asarray(meas.ids))) + 1, 1))  # slot = id
+            capacity = max(need, int(cfg.filter.get("capacity", need)))
+        else:
+            capacity = int(cfg.filter.get("capacity", 400))
+    ga = float(_resolve(log, "gate_accept", gate_accept, 4.0))
+    gn = float(_resolve(log, "gate_new", gate_new, 25.0))
+    motion, sensor = cfg.motion_model(), cfg.sensor()
+    params = cfg.noise() if noise is None else noise
+    kw = dict(association=association, gate_accept=ga, gate_new=gn)
+    if filter == "ekf":
+        filt = F.EKFSLAM(motion, sensor, capacity, update_mode=update, **kw)
+        key = None
+    else:
+        filt = F.FastSLAM(motion, sensor, capacity, num_particles=num_particles, version=2, **kw)
+        key = jr.key(seed)
+    dtype = meas.controls.dtype
+    pose0 = jnp.asarray(cfg.initial_pose, dtype)
+    cov0 = jnp.asarray(cfg.initial_cov, dtype)
+    settings = {"capacity": capacity, "gate_accept": ga, "gate_new": gn, "max_steps": max_steps}
+    return log, filt, params, ep, key, pose0, cov0, settings
 
 
 def _finite_or_none(v: float):
@@ -383,18 +419,22 @@ def replay_job(
     num_particles: int = 100,
     seed: int = 0,
     plots: bool = True,
+    config: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Replay a log folder with a SLAM filter and write the results (see the module docs).
 
-    Arguments as `replay`; `plots=False` skips ``map.png`` and ``nis.png``. Returns the summary
-    (also written as ``summary.json``); ``summary["result"]`` is empty on success, else the
-    failure (e.g. capacity exceeded), in which case the estimates are still written.
+    Arguments as `replay`; `plots=False` skips ``map.png`` and ``nis.png``; `config`: a
+    ``log.json`` to use instead of the log's own (e.g. the one `tune_log` writes). Returns the
+    summary (also written as ``summary.json``); ``summary["result"]`` is empty on success, else
+    the failure (e.g. capacity exceeded), in which case the estimates are still written.
     """
     from . import __version__
-    from .data import read_log
+    from .data import read_log, read_log_config
 
     log_dir, out_dir = os.fspath(log_dir), os.fspath(out_dir)
     log = read_log(log_dir)
+    if config is not None:
+        log = dataclasses.replace(log, config=read_log_config(config))
     res = replay(
         log,
         filter=filter,
@@ -497,3 +537,141 @@ def convert_victoria_park(data_dir: str | os.PathLike, out_dir: str | os.PathLik
 
     write_log(out_dir, victoria_park_log(data_dir))
     return validate_log(out_dir)
+
+
+def tune_log(
+    log_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    seconds: float | None = None,
+    association: str = "nn",
+    capacity: int | None = None,
+    fit_steering_bias: bool = False,
+    solver: str = "bfgs",
+    max_steps: int = 30,
+    progress=None,
+) -> dict[str, Any]:
+    """Fit a log's noise sigmas (and optionally a steering bias) by maximising EKF-SLAM's
+    innovation likelihood on the log, from the log's own values, and write them in the
+    ``log.json`` form.
+
+    The fit runs on the first `seconds` of the log (default: all of it; reverse mode over a
+    long log costs a few forward passes per solver step, see `jaxslam.tuning.fit`). With
+    nearest-neighbour association the set of accepted observations depends on the noise, so the
+    likelihood is not that of fixed data and favours larger noise somewhat (see
+    `jaxslam.tuning.innovation_nll`); with ids in the log use ``association="known"``.
+
+    Writes, atomically, ``out_dir/log.json`` (the log's ``log.json`` with the fitted noise,
+    and the steering bias in ``meta.fitted_steering_bias`` if fitted: replay with it by
+    copying it over the log's, or ``jaxslam replay LOGDIR --config out_dir/log.json``) and
+    ``out_dir/tune.json`` (initial and fitted sigmas, loss history, iterations, seconds, NIS per
+    degree of freedom before and after on the fitted segment). Returns the ``tune.json``
+    object.
+    """
+    import jax
+    import optimistix as optx
+
+    from . import __version__, filters as F
+    from .tuning import ModelParams, fit, tune_spec
+
+    solvers = {
+        "bfgs": lambda: optx.BFGS(rtol=1e-6, atol=1e-6),
+        "lm": lambda: optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6),
+    }
+    if solver not in solvers:
+        raise ValueError(f"tune_log: solver must be one of {sorted(solvers)}, got {solver!r}")
+    if association not in ("known", "nn"):
+        raise ValueError(f"tune_log: association must be 'known' or 'nn', got {association!r}")
+    if seconds is not None and not seconds > 0:
+        raise ValueError(f"tune_log: seconds must be > 0, got {seconds}")
+    log, filt, params, ep, _, pose0, cov0, st = _setup(
+        log_dir,
+        filter="ekf",
+        association=association,
+        capacity=capacity,
+        gate_accept=None,
+        gate_new=None,
+        update="batch",
+        max_steps=None,
+        min_range=None,
+        max_range=None,
+        noise=None,
+        num_particles=1,
+        seed=0,
+    )
+    t = np.asarray(ep.t)
+    K = len(t) if seconds is None else int(np.searchsorted(t, t[0] + seconds, side="right"))
+    if K < 2:
+        raise ValueError(f"tune_log: the first {seconds} s of the log hold fewer than 2 scans")
+    meas = jax.tree.map(lambda a: a[:K], ep.measurements)
+    init = ModelParams.from_filter(filt, params)
+    spec = tune_spec(init, steering_bias=fit_steering_bias)
+    res = fit(
+        filt,
+        init,
+        meas,
+        loss="nll",
+        tune=spec,
+        solver=solvers[solver](),
+        max_steps=max_steps,
+        init_pose=pose0,
+        init_cov=cov0,
+        progress=progress,
+    )
+    cfg = log.config
+    fitted_noise = res.params.noise
+    new_cfg = cfg.replace(
+        control_std=tuple(float(v) for v in np.asarray(fitted_noise.control_std)),
+        obs_std=tuple(float(v) for v in np.asarray(fitted_noise.obs_std)),
+    )
+    if fit_steering_bias:
+        meta = dict(new_cfg.meta)
+        meta["fitted_steering_bias"] = float(res.params.steering_bias)
+        new_cfg = new_cfg.replace(meta=meta)
+
+    def nis_per_dof(q):
+        f, noise = q.apply(filt)
+        tr = jax.jit(
+            lambda m: F.run_filter(f, noise, m, init_pose=pose0, init_cov=cov0, throw=False)
+        )(meas)
+        nis, upd = np.asarray(tr.info.nis), np.asarray(tr.info.assoc) >= 0
+        return float(nis[upd].sum() / (2 * max(int(upd.sum()), 1))), int(upd.sum())
+
+    before, n_before = nis_per_dof(init)
+    after, n_after = nis_per_dof(res.params)
+    std = lambda n: {  # noqa: E731
+        "control": dict(zip(cfg.control_columns, np.asarray(n.control_std).tolist())),
+        "nominal_dt": cfg.nominal_dt,
+        "observation": dict(zip(("range", "bearing"), np.asarray(n.obs_std).tolist())),
+    }
+    out = {
+        "jaxslam_version": __version__,
+        "command": "tune",
+        "log": os.path.abspath(os.fspath(log_dir)),
+        "association": association,
+        "capacity": st["capacity"],
+        "epochs": K,
+        "log_seconds": float(t[K - 1] - t[0]),
+        "solver": solver,
+        "initial": {"noise_std": std(init.noise)},
+        "fitted": {
+            "noise_std": std(fitted_noise),
+            **({"steering_bias": float(res.params.steering_bias)} if fit_steering_bias else {}),
+        },
+        "loss_initial": float(res.loss_history[0]),
+        "loss_final": res.loss,
+        "loss_history": [float(x) for x in res.loss_history],
+        "iterations": res.num_steps,
+        "result": res.message,
+        "success": res.success,
+        "fit_seconds": res.seconds,
+        "nis_per_dof_before": before,
+        "nis_per_dof_after": after,
+        "updates_before": n_before,
+        "updates_after": n_after,
+    }
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    write_json(os.path.join(out_dir, "log.json"), new_cfg.to_dict())
+    write_json(os.path.join(out_dir, "tune.json"), _json_safe(out))
+    return out

@@ -13,11 +13,13 @@ import pytest
 
 import jaxslam as js
 from jaxslam import replay
+from jaxslam.cli import main
 from jaxslam.data import (
     Log,
     LogConfig,
     log_epochs,
     read_log,
+    read_log_config,
     simulation_log,
     validate_log,
     write_log,
@@ -409,3 +411,48 @@ def test_replay_rejects_bad_choices(log_dir, tmp_path):
     no_ids = Log(**{**small_log().__dict__, "obs_ids": None})
     with pytest.raises(ValueError, match="needs an `id` column"):
         replay.replay(no_ids, association="known")
+
+
+def test_tune_on_a_log_recovers_the_noise_and_writes_a_replayable_log_json(sim_run, tmp_path):
+    """`jaxslam tune LOG`: a simulated log whose log.json states every sigma x2; fitting on the
+    first minute with known ids brings the sigmas back towards the simulator's, and the written
+    log.json (same schema, fitted noise) replays."""
+    scn, sim, d = sim_run
+    wrong = tmp_path / "wrong"
+    log = read_log(d)
+    cfg = log.config
+    true_c, true_o = np.array(cfg.control_std), np.array(cfg.obs_std)
+    bad = Log(
+        **{
+            **log.__dict__,
+            "config": cfg.replace(control_std=tuple(2 * true_c), obs_std=tuple(2 * true_o)),
+        }
+    )
+    write_log(wrong, bad)
+    out = tmp_path / "tuned"
+    rc = main(["tune", str(wrong), "--seconds", "60", "--association", "known", "--out", str(out)])
+    assert rc == 0
+    r = json.loads((out / "tune.json").read_text())
+    fitted = read_log_config(out / "log.json")
+    np.testing.assert_allclose(
+        list(r["fitted"]["noise_std"]["observation"].values()), fitted.obs_std, rtol=1e-12
+    )
+    err0 = np.abs(np.log(np.r_[2 * true_c, 2 * true_o] / np.r_[true_c, true_o]))
+    err1 = np.abs(np.log(np.r_[fitted.control_std, fitted.obs_std] / np.r_[true_c, true_o]))
+    assert np.all(err1[2:] < 0.1), err1  # the observation sigmas: many observations in a minute
+    assert np.all(err1 < 0.5 * err0), err1  # every sigma at least halves its log error
+    assert r["loss_final"] < r["loss_initial"]
+    s = replay.replay_job(wrong, tmp_path / "rep", config=out / "log.json", plots=False)
+    assert s["result"] == "" and s["noise_std"]["observation"]["range"] == fitted.obs_std[0]
+
+
+def test_replay_reports_capacity_overflow_with_its_message(log_dir, tmp_path):
+    s = replay.replay_job(log_dir, tmp_path / "o", capacity=1, plots=False)
+    assert s["result"].startswith("Landmark capacity exceeded") and s["landmarks_dropped"] > 0
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["result"] == s["result"]
+    assert (
+        main(
+            ["replay", str(log_dir), "--capacity", "1", "--no-plots", "--out", str(tmp_path / "c")]
+        )
+        == 1
+    )
