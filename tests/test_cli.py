@@ -156,29 +156,42 @@ def test_montecarlo_fastslam_reports_particle_statistics(tmp_path):
     assert s["failed_runs"] == 0
 
 
-@pytest.mark.parametrize(
-    "name, kw",
-    [
-        ("iekf", {"iterations": 2}),
-        ("ekf-ideal", {"linearization": "ideal"}),
-    ],
-)
-def test_montecarlo_ekf_variants_agree_with_the_api(tmp_path, name, kw):
+def test_montecarlo_ekf_ideal_agrees_with_the_api(tmp_path):
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
     cfg = tmp_path / "small.json"
     cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
-    out = tmp_path / name
-    extra = ["--iterations", "2"] if name == "iekf" else []
-    args = ["montecarlo", "--filter", name, *extra, "--association", "known", "--runs", "2"]
+    out = tmp_path / "ideal"
+    args = ["montecarlo", "--filter", "ekf-ideal", "--association", "known", "--runs", "2"]
     assert main([*args, "--config", str(cfg), "--quiet", "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["filter"] == name and s["failed_runs"] == 0
-    assert ("iterations" in s) == (name == "iekf")
+    assert s["filter"] == "ekf-ideal" and s["failed_runs"] == 0 and "iterations" not in s
     scn = js.sim.Scenario.create(lm, wp)
-    f = js.EKFSLAM.from_scenario(scn, association="known", **kw)
+    f = js.EKFSLAM.from_scenario(scn, association="known", linearization="ideal")
     res = js.montecarlo(f, scn.noise(), scn, runs=2, key=jr.key(0))
     with np.load(out / "results.npz") as r:
         np.testing.assert_allclose(r["anees_pose"], res.anees_pose, rtol=1e-10)
+
+
+@pytest.mark.parametrize(
+    "argv, expect",
+    [
+        (["--filter", "iekf"], {"iterations": 3, "linearization": "standard"}),
+        (["--filter", "iekf", "--iterations", "5"], {"iterations": 5}),
+        (["--filter", "ekf-fej"], {"iterations": 1, "linearization": "fej"}),
+        (
+            ["--filter", "ekf-ideal", "--heading-sensor"],
+            {"linearization": "ideal", "heading_sensor": True},
+        ),
+    ],
+)
+def test_filter_flags_build_the_variant(argv, expect):
+    from jaxslam.cli import _build_filter, build_parser
+
+    args = build_parser().parse_args(["montecarlo", *argv])
+    f = _build_filter(args, js.scenarios.loop())
+    for k, v in expect.items():
+        assert getattr(f, k) == v, k
+    assert (f.truth is not None) == (f.linearization == "ideal")
 
 
 def test_variant_options_are_checked():
