@@ -1,0 +1,134 @@
+"""Benchmark: how EKF-SLAM's cost scales with the landmark capacity and the number of runs,
+against the memory roofline measured in the same process.
+
+    python experiments/bench_scaling.py [--data ../shared/data/bailey_webmap]
+        [--capacity 35 100 300 1000] [--runs 1 100] [--epochs 200] [--out DIR]
+
+For each capacity ``N`` (state size ``n = 3 + 2N``) and number of runs, a vmapped
+`run_filter` over the first ``--epochs`` epochs of the reference map (nearest-neighbour
+association) is compiled, then timed. Reported per configuration: run-epochs per second, the
+compile time, XLA's memory analysis of the compiled call (arguments + outputs + temporaries:
+its peak working set), and the fraction of the memory roofline reached. The roofline model: an
+epoch's batch update reads and writes the covariance once (``16 n^2`` bytes in float64; the
+prediction, gating and augmentation touch O(n) of it), so ``16 n^2 x run-epochs/s`` is the
+covariance traffic achieved; the reference is the bandwidth of a fused elementwise pass
+(``P * a + b``, read and write) over an array of the same shape, measured in the same run.
+Writes ``bench_scaling.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import jax.random as jr  # noqa: E402
+
+import jaxslam as js  # noqa: E402
+
+HERE = pathlib.Path(__file__).resolve().parent
+
+
+def _best_of(fn, *args, repeat=3):
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def copy_bandwidth(shape, passes: int = 20) -> float:
+    """Bytes per second of a fused read-modify-write pass over a float64 array of `shape`
+    (`passes` of them in one compiled loop, so call overhead does not count)."""
+    x = jnp.ones(shape)
+    f = jax.jit(lambda a: jax.lax.fori_loop(0, passes, lambda i, b: b * 1.0000001 + 1e-9, a))
+    t = _best_of(f, x)
+    return passes * 2 * x.size * 8 / t
+
+
+def measure(scn, capacity: int, runs: int, epochs: int) -> dict:
+    ekf = js.EKFSLAM.from_scenario(scn, capacity=capacity, association="nn")
+    keys = jr.split(jr.key(0), runs)
+    data = jax.vmap(js.simulate, (0, None))(keys, scn)
+    meas = jax.tree.map(lambda a: a[:, :epochs], data.measurements)
+    noise = scn.noise()
+
+    def run(m):
+        tr = js.run_filter(ekf, noise, m, saveat=js.SaveAt(pose=True, info=False), throw=False)
+        return tr.pose, tr.final_state.active.sum()
+
+    fn = jax.jit(jax.vmap(run))
+    t0 = time.perf_counter()
+    compiled = fn.lower(meas).compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    peak = None
+    if mem is not None:
+        peak = int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes)
+    t = _best_of(compiled, meas, repeat=2)
+    n = 3 + 2 * capacity
+    rate = runs * epochs / t
+    bw = copy_bandwidth((runs, n, n))
+    achieved = 16 * n * n * rate
+    return {
+        "capacity": capacity,
+        "state_dim": n,
+        "runs": runs,
+        "epochs": epochs,
+        "compile_seconds": compile_s,
+        "seconds": t,
+        "run_epochs_per_second": rate,
+        "xla_peak_bytes": peak,
+        "covariance_bytes_per_second": achieved,
+        "pass_bandwidth_bytes_per_second": bw,
+        "roofline_fraction": achieved / bw,
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--data", default=str(HERE.parent.parent / "shared" / "data" / "bailey_webmap"))
+    p.add_argument("--capacity", type=int, nargs="+", default=[35, 100, 300, 1000])
+    p.add_argument("--runs", type=int, nargs="+", default=[1, 100])
+    p.add_argument("--epochs", type=int, default=200)
+    p.add_argument("--out", default="results/bench")
+    args = p.parse_args(argv)
+    scn = js.data.load_webmap(args.data, loops=1)
+    rows = []
+    print(f"device: {jax.devices()[0].platform}, cores: {os.cpu_count()}, float64")
+    print(
+        f"{'capacity':>8} {'n':>5} {'runs':>5} {'compile s':>9} {'run-epochs/s':>13} "
+        f"{'XLA peak MB':>11} {'cov GB/s':>9} {'pass GB/s':>9} {'roofline':>8}"
+    )
+    for cap in args.capacity:
+        for runs in args.runs:
+            r = measure(scn, cap, runs, args.epochs)
+            rows.append(r)
+            peak = "-" if r["xla_peak_bytes"] is None else f"{r['xla_peak_bytes'] / 2**20:.1f}"
+            print(
+                f"{cap:>8} {r['state_dim']:>5} {runs:>5} {r['compile_seconds']:>9.2f} "
+                f"{r['run_epochs_per_second']:>13,.0f} {peak:>11} "
+                f"{r['covariance_bytes_per_second'] / 1e9:>9.2f} "
+                f"{r['pass_bandwidth_bytes_per_second'] / 1e9:>9.2f} "
+                f"{r['roofline_fraction']:>8.0%}",
+                flush=True,
+            )
+    os.makedirs(args.out, exist_ok=True)
+    with js.io.atomic_path(os.path.join(args.out, "bench_scaling.json")) as tmp:
+        with open(tmp, "w") as f:
+            json.dump({"device": jax.devices()[0].platform, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
