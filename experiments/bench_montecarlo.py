@@ -2,7 +2,8 @@
 jaxslam against a plain-numpy per-run loop of the same filter, side by side in one process.
 
     python experiments/bench_montecarlo.py [--data ../shared/data/bailey_webmap] [--runs 1 100 1000]
-        [--fastslam --particles 100 1000 --fastslam-runs 1 100]
+        [--fastslam --particles 100 1000 --fastslam-runs 1 100 --fastslam-epochs N
+         --numpy-epochs 40 --fastslam-only]
 
 Prints run-epochs per second for both and their ratio, and the compile time; writes
 ``bench_montecarlo.json`` next to the given ``--out``. The numpy loop is timed on a few runs
@@ -69,10 +70,31 @@ def numpy_fastslam_rate(scn, particles: int, epochs: int) -> float:
     return particles * epochs / (time.perf_counter() - t0)
 
 
-def fastslam_rows(scn, particles_list, runs_list, numpy_epochs):
+def truncate(scn, epochs: int | None):
+    """The scenario's first `epochs` observation epochs (the whole course if None)."""
+    if epochs is None or epochs >= scn.num_epochs:
+        return scn
+    t = epochs * scn.steps_per_epoch
+    return js.Scenario(
+        landmarks=scn.landmarks,
+        waypoints=scn.waypoints,
+        course_poses=scn.course_poses[: t + 1],
+        course_controls=scn.course_controls[:t],
+        params=scn.params,
+        num_epochs=int(epochs),
+        max_obs=scn.max_obs,
+    )
+
+
+def fastslam_rows(scn, particles_list, runs_list, numpy_epochs, epochs=None):
     rows = []
+    scn = truncate(scn, epochs)
     print(
-        f"\n{'filter':>10} {'particles':>9} {'runs':>5} {'compile s':>9} {'particle-epochs/s':>18} {'numpy':>12} {'x numpy':>8}"
+        f"\nFastSLAM (known association, {scn.num_epochs} epochs of the reference loop timed; "
+        f"numpy: {numpy_epochs} epochs of one run)"
+    )
+    print(
+        f"{'filter':>10} {'particles':>9} {'runs':>5} {'compile s':>9} {'run s':>8} {'particle-epochs/s':>18} {'numpy':>12} {'x numpy':>8}"
     )
     for particles in particles_list:
         np_rate = numpy_fastslam_rate(scn, particles, numpy_epochs)
@@ -88,6 +110,7 @@ def fastslam_rows(scn, particles_list, runs_list, numpy_epochs):
                         filter=f"fastslam{version}",
                         particles=particles,
                         runs=runs,
+                        epochs=res.epochs,
                         compile_seconds=res.compile_seconds,
                         run_seconds=res.run_seconds,
                         particle_epochs_per_second=rate,
@@ -96,7 +119,8 @@ def fastslam_rows(scn, particles_list, runs_list, numpy_epochs):
                     )
                 )
                 print(
-                    f"{'fastslam' + str(version):>10} {particles:>9} {runs:>5} {res.compile_seconds:>9.1f} {rate:>18,.0f} {np_rate:>12,.0f} {rate / np_rate:>8.1f}"
+                    f"{'fastslam' + str(version):>10} {particles:>9} {runs:>5} {res.compile_seconds:>9.1f} {res.run_seconds:>8.2f} {rate:>18,.0f} {np_rate:>12,.0f} {rate / np_rate:>8.1f}",
+                    flush=True,
                 )
     return rows
 
@@ -115,14 +139,28 @@ def main(argv=None):
     p.add_argument(
         "--numpy-epochs", type=int, default=40, help="epochs timed for the numpy FastSLAM loop"
     )
+    p.add_argument(
+        "--fastslam-epochs",
+        type=int,
+        default=None,
+        help="time FastSLAM on the first N epochs of the loop only (default: the whole loop)",
+    )
+    p.add_argument(
+        "--fastslam-only", action="store_true", help="skip the EKF-SLAM rows (implies --fastslam)"
+    )
     args = p.parse_args(argv)
     scn = js.data.load_webmap(args.data, loops=1)
     ekf = js.EKFSLAM.from_scenario(scn, association="nn", capacity=scn.num_landmarks + 5)
     print(f"device: {jax.devices()[0].device_kind}, cores: {os.cpu_count()}, float64")
-    np_rate = numpy_rate(scn, args.numpy_runs)
-    print(f"numpy per-run loop: {np_rate:,.0f} run-epochs/s ({args.numpy_runs} runs timed)")
     rows = []
-    print(f"{'runs':>6} {'compile s':>10} {'run s':>8} {'jaxslam run-epochs/s':>22} {'x numpy':>8}")
+    if args.fastslam_only:
+        args.fastslam, args.runs = True, []
+    else:
+        np_rate = numpy_rate(scn, args.numpy_runs)
+        print(f"numpy per-run loop: {np_rate:,.0f} run-epochs/s ({args.numpy_runs} runs timed)")
+        print(
+            f"{'runs':>6} {'compile s':>10} {'run s':>8} {'jaxslam run-epochs/s':>22} {'x numpy':>8}"
+        )
     for runs in args.runs:
         res = js.montecarlo(ekf, scn.noise(), scn, runs=runs, key=jr.key(0))
         rate = runs * res.epochs / res.run_seconds
@@ -141,7 +179,9 @@ def main(argv=None):
         )
     fs_rows = []
     if args.fastslam:
-        fs_rows = fastslam_rows(scn, args.particles, args.fastslam_runs, args.numpy_epochs)
+        fs_rows = fastslam_rows(
+            scn, args.particles, args.fastslam_runs, args.numpy_epochs, args.fastslam_epochs
+        )
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "bench_montecarlo.json"), "w") as f:
         json.dump({"epochs": scn.num_epochs, "ekf": rows, "fastslam": fs_rows}, f, indent=2)

@@ -248,28 +248,37 @@ def test_fastslam2_proposal_matches_information_form():
 COMPARE = 10  # runs on which FastSLAM 2.0 is compared with EKF-SLAM and FastSLAM 1.0
 
 
-@pytest.fixture(scope="module")
-def monte_carlo(scn, runs):
-    """FastSLAM 2.0 vmapped over `RUNS` runs; EKF-SLAM and FastSLAM 1.0 on the first `COMPARE`
-    of them (a Python loop over one compiled run), all with known association."""
-    meas = jax.tree.map(lambda a: a[:, :HORIZON], runs.measurements)
-    truth = jax.tree.map(lambda a: a[:, :HORIZON], runs.truth)
-    noise = scn.noise()
-    keys = jr.split(jr.key(12), RUNS)
+@eqx.filter_jit
+def _run_batch(filt, noise, meas, keys):
+    """`run_filter` vmapped over runs (``keys=None``: a filter that does not sample). One
+    compilation per filter configuration and data shape, shared by the fixtures below."""
+    if keys is None:
+        return jax.vmap(lambda m: js.run_filter(filt, noise, m, throw=False))(meas)
+    return jax.vmap(lambda m, k: js.run_filter(filt, noise, m, key=k, throw=False))(meas, keys)
+
+
+def _study_filters(scn):
     fs = {
         v: FastSLAM.from_scenario(scn, num_particles=PARTICLES, version=v, association="known")
         for v in (1, 2)
     }
+    return fs, js.EKFSLAM.from_scenario(scn, association="known")
+
+
+@pytest.fixture(scope="module")
+def monte_carlo(scn, runs):
+    """FastSLAM 2.0 over `RUNS` runs; EKF-SLAM and FastSLAM 1.0 on the first `COMPARE` of them,
+    all with known association."""
+    meas = jax.tree.map(lambda a: a[:, :HORIZON], runs.measurements)
+    truth = jax.tree.map(lambda a: a[:, :HORIZON], runs.truth)
+    noise = scn.noise()
+    keys = jr.split(jr.key(12), RUNS)
+    fs, ekf = _study_filters(scn)
+    first = lambda tr: jax.tree.map(lambda a: a[:COMPARE], tr)
     out = {"truth": truth}
-    out[2] = jax.vmap(lambda m, k: js.run_filter(fs[2], noise, m, key=k, throw=False))(meas, keys)
-    ekf = js.EKFSLAM.from_scenario(scn, association="known")
-    loop = {
-        "ekf": lambda m, k: js.run_filter(ekf, noise, m, throw=False),
-        1: lambda m, k: js.run_filter(fs[1], noise, m, key=k, throw=False),
-    }
-    for name, fn in loop.items():
-        trs = [fn(jax.tree.map(lambda a: a[r], meas), keys[r]) for r in range(COMPARE)]
-        out[name] = jax.tree.map(lambda *a: jnp.stack(a), *trs)
+    out[2] = _run_batch(fs[2], noise, meas, keys)
+    out[1] = first(_run_batch(fs[1], noise, meas, keys))
+    out["ekf"] = first(_run_batch(ekf, noise, meas, None))
     for tr in out.values():
         if isinstance(tr, js.Trace):
             assert np.all(np.asarray(tr.result._value) == js.RESULTS.successful._value)
@@ -318,6 +327,62 @@ def test_fastslam2_has_lower_weight_variance(monte_carlo):
         d = np.asarray(info.distinct_ancestors)
         assert np.all(np.diff(d, axis=-1) <= 0) and np.all(d >= 1)
         assert np.all(np.isfinite(np.asarray(info.loglik)))
+
+
+# -- dead reckoning: nothing observed ----------------------------------------------------------
+@pytest.fixture(scope="module")
+def dead_reckoning(scn, runs):
+    """The study's runs with every observation marked invalid: nothing is ever observed, the
+    weights stay uniform, FastSLAM 1.0's particles are a sample of the motion model (each
+    particle draws its own control noise at every control step) and 2.0's a sample of the
+    linearised prediction. FastSLAM 1.0 and 2.0 with `PARTICLES` particles and EKF-SLAM (then
+    prediction only) on the same data; the shapes and filters of `monte_carlo`, so nothing is
+    compiled again."""
+    meas = jax.tree.map(lambda a: a[:, :HORIZON], runs.measurements)
+    meas = eqx.tree_at(lambda m: m.valid, meas, jnp.zeros_like(meas.valid))
+    noise = scn.noise()
+    keys = jr.split(jr.key(13), RUNS)
+    fs, ekf = _study_filters(scn)
+    out = {"truth": jax.tree.map(lambda a: a[:, :HORIZON], runs.truth)}
+    out["ekf"] = _run_batch(ekf, noise, meas, None)
+    for v in (1, 2):
+        out[v] = _run_batch(fs[v], noise, meas, keys)
+    return out
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_dead_reckoning_is_the_motion_model(dead_reckoning, version):
+    """The particle cloud's weighted mean and covariance are the EKF prediction's up to the
+    sampling error of `PARTICLES` particles, and the average pose NEES is inside the 95 % band.
+    Control noise drawn once per epoch instead of once per control step (8 times the variance),
+    shared between particles or mis-scaled, or weights that move without observations, fail
+    here."""
+    tr, ekf = dead_reckoning[version], dead_reckoning["ekf"]
+    assert np.all(np.asarray(tr.result._value) == js.RESULTS.successful._value)
+    info = tr.info
+    np.testing.assert_allclose(info.neff, PARTICLES, rtol=1e-9)
+    assert not np.any(np.asarray(info.resampled))
+    np.testing.assert_array_equal(info.distinct_ancestors, PARTICLES)
+    # Mean against the EKF prediction: chi2_3 / PARTICLES sampling error (mean 0.01). FastSLAM
+    # 1.0 also has the motion model's true nonlinear mean (E cos(G + e) = cos(G) exp(-s^2 / 2):
+    # 1.2 cm behind the EKF's after the 9 m here, about 0.1 sd along the track).
+    P = np.asarray(ekf.pose_cov)
+    d = np.array(tr.pose - ekf.pose)
+    d[..., 2] = _wrap(d[..., 2])
+    maha = np.einsum("...i,...ij,...j->...", d, np.linalg.inv(P), d)
+    assert maha.mean() < 0.05, maha.mean()
+    assert np.all(maha < 0.5), maha.max()
+    # Covariance: generalised eigenvalues of (P_particles, P_ekf) near 1 (sample-covariance
+    # eigenvalues of P particles spread by about 2 sqrt(3 / P) = 0.2 either way).
+    Li = np.linalg.inv(np.linalg.cholesky(P))
+    ev = np.linalg.eigvalsh(Li @ np.asarray(tr.pose_cov) @ np.swapaxes(Li, -1, -2))
+    assert abs(np.log(ev).mean()) < 0.03, np.log(ev).mean()
+    assert np.all(np.abs(np.log(ev)) < 0.4), np.abs(np.log(ev)).max()
+    # Consistency against the truth.
+    anees = _pose_nees(dead_reckoning["truth"], tr).mean(axis=0)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * RUNS) / RUNS
+    assert lo < anees.mean() < hi, (anees, lo, hi)
+    assert np.mean((anees > lo) & (anees < hi)) >= 0.8, (anees, lo, hi)
 
 
 # -- nearest-neighbour association, per particle; capacity overflow ----------------------------

@@ -320,6 +320,16 @@ class FastSLAM(AbstractFilter):
         neff = effective_sample_size(lw)
         best = jnp.argmax(lw).astype(jnp.int32)
         info_nis, info_assoc = nis[best], assoc[best]
+        if self.association == "known":  # only the reported particle's NIS is needed
+            info_nis = self._known_nis(
+                state.poses[best],
+                state.pose_covs[best],
+                state.means[best],
+                state.covs[best],
+                z,
+                info_assoc,
+                R,
+            )
         info_expected = expected_association(state.active[best], state.slot_id[best], ids, valid)
 
         estimate = _weighted_pose(poses, lw)
@@ -441,10 +451,7 @@ class FastSLAM(AbstractFilter):
             n_bad_ids = jnp.sum(valid & ~in_range).astype(jnp.int32)
             upd = assoc >= 0
             jsafe = jnp.where(upd, assoc, 0)
-            zhat, S = jax.vmap(predicted)(means[jsafe], covs[jsafe])
-            nu = jax.vmap(sensor.residual)(z, zhat)
-            Sinv, _ = jax.vmap(_inv2)(S)
-            nis = jnp.einsum("mi,mij,mj->m", nu, Sinv, nu)
+            nis = jnp.zeros(z.shape[0], pose.dtype)  # `update` computes the best particle's
         nis = jnp.where(upd, nis, 0.0)
 
         # 2. Draw the pose.
@@ -470,6 +477,24 @@ class FastSLAM(AbstractFilter):
             assoc,
             n_dropped + n_bad_ids,
         )
+
+    def _known_nis(self, pose, pose_cov, means, covs, z, assoc, R):
+        """``nu^T S^-1 nu`` of each re-observed landmark of one particle at its predicted pose
+        (FastSLAM 1.0: ``S = H_f P_f H_f^T + R``; 2.0: plus ``H_v P_pred H_v^T``), 0 elsewhere."""
+        sensor = self.sensor
+        upd = assoc >= 0
+        j = jnp.where(upd, assoc, 0)
+
+        def one(zm, m, C):
+            Hv, Hf = sensor.jacobians(pose, m)
+            S = Hf @ C @ Hf.T + R
+            if self.version == 2:
+                S = S + Hv @ pose_cov @ Hv.T
+            nu = sensor.residual(zm, sensor(pose, m))
+            return nu @ _inv2(symmetrize(S))[0] @ nu
+
+        nis = jax.vmap(one)(z, means[j], covs[j])
+        return jnp.where(upd, nis, 0.0)
 
     def _sample_proposal(self, eps, x_pred, P_pred, means, covs, z, slots, upd, R):
         """FastSLAM 2.0: the locally optimal proposal of one particle, sampled as
@@ -518,45 +543,61 @@ class FastSLAM(AbstractFilter):
         """Sequentially over the observations: the 2x2 EKF update of the associated landmark
         (accumulating ``log N(nu; 0, H_f P_f H_f^T + R)``) or a new landmark in the next free
         slot (``known``: slot = id). Returns the map, the log-likelihood, the reported
-        associations (augmented: `NEW`, no free slot: `DROPPED`) and the dropped count."""
+        associations (augmented: `NEW`, no free slot: `DROPPED`) and the dropped count.
+
+        The ``M`` target slots are gathered once, updated in that small working set (a write
+        goes to every observation with the same target, so repeated targets see each other's
+        updates in order) and written back once: the ``(N, ...)`` map is read and written once
+        per epoch, not once per observation."""
         sensor = self.sensor
         N = self.capacity
         known = self.association == "known"
         dtype = pose.dtype
+        upd = assoc >= 0
+        new = assoc == NEW
+        if known:
+            s = jnp.where(ids < N, ids, N)
+        else:  # slots fill in order: the next free one, after the earlier new landmarks
+            n_new = new.astype(jnp.int32)
+            s = jnp.sum(active).astype(jnp.int32) + jnp.cumsum(n_new) - n_new
+        s = s.astype(jnp.int32)
+        do_new = new & (s >= 0) & (s < N)
+        t = jnp.clip(jnp.where(upd, assoc, s), 0, N - 1).astype(jnp.int32)
+        writes = upd | do_new
+        same = (t[:, None] == t[None, :]) & writes[None, :]  # (M, M): rows sharing a target
 
         def one(carry, inp):
-            means, covs, active, slot_id, ll, n_drop = carry
-            zm, am, idm = inp
-            upd = am >= 0
-            new = am == NEW
-            j = jnp.where(upd, am, 0)
-            m_upd, C_upd, l = _landmark_update(sensor, pose, means[j], covs[j], zm, R)
-            s = jnp.where(idm < N, idm, N) if known else jnp.sum(active)
-            s = s.astype(jnp.int32)
-            fits = (s >= 0) & (s < N)
-            do_new = new & fits
-            s = jnp.clip(s, 0, N - 1)
+            rows_m, rows_C, ll = carry
+            zm, u, w, hit, k = inp
+            m_upd, C_upd, l = _landmark_update(sensor, pose, rows_m[k], rows_C[k], zm, R)
             _, Gz = sensor.inverse_jacobians(pose, zm)
             m_new, C_new = sensor.inverse(pose, zm), symmetrize(Gz @ R @ Gz.T)
-            t = jnp.where(upd, j, s)
-            # A one-hot write mask (no scatter).
-            hit = (jnp.arange(N, dtype=jnp.int32) == t) & (upd | do_new)
-            m_t = jnp.where(upd, m_upd, m_new)
-            C_t = jnp.where(upd, C_upd, C_new)
-            means = jnp.where(hit[:, None], m_t, means)
-            covs = jnp.where(hit[:, None, None], C_t, covs)
-            active = active | (hit & do_new)
-            slot_id = jnp.where(hit & do_new, idm, slot_id)
-            ll = ll + jnp.where(upd, l, 0.0)
-            n_drop = n_drop + (new & ~fits).astype(jnp.int32)
-            out = jnp.where(new, jnp.where(fits, NEW, DROPPED), am).astype(jnp.int32)
-            return (means, covs, active, slot_id, ll, n_drop), out
+            m_t = jnp.where(u, m_upd, m_new)
+            C_t = jnp.where(u, C_upd, C_new)
+            hit = hit & w
+            rows_m = jnp.where(hit[:, None], m_t, rows_m)
+            rows_C = jnp.where(hit[:, None, None], C_t, rows_C)
+            return (rows_m, rows_C, ll + jnp.where(u, l, 0.0)), None
 
-        carry = (means, covs, active, slot_id, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
-        (means, covs, active, slot_id, ll, n_drop), assoc = jax.lax.scan(
-            one, carry, (z, assoc, ids)
-        )
-        return means, covs, active, slot_id, ll, assoc, n_drop
+        M = z.shape[0]
+        carry = (means[t], covs[t], jnp.zeros((), dtype))
+        xs = (z, upd, writes, same, jnp.arange(M, dtype=jnp.int32))
+        (rows_m, rows_C, ll), _ = jax.lax.scan(one, carry, xs)
+        # Write back once (a one-hot selection over the slots, no scatter): slot n takes the
+        # working-set row of an observation that wrote it (all such rows are equal).
+        hit = (t[:, None] == jnp.arange(N, dtype=jnp.int32)[None, :]) & writes[:, None]  # (M, N)
+        any_hit = jnp.any(hit, axis=0)
+        row = jnp.argmax(hit, axis=0)
+        means = jnp.where(any_hit[:, None], rows_m[row], means)
+        covs = jnp.where(any_hit[:, None, None], rows_C[row], covs)
+        created = (t[:, None] == jnp.arange(N, dtype=jnp.int32)[None, :]) & do_new[:, None]
+        any_new = jnp.any(created, axis=0)
+        active = active | any_new
+        last_new = M - 1 - jnp.argmax(created[::-1], axis=0)  # the last creator, as in order
+        slot_id = jnp.where(any_new, ids[last_new], slot_id)
+        n_drop = jnp.sum(new & ~do_new).astype(jnp.int32)
+        out = jnp.where(new, jnp.where(do_new, NEW, DROPPED), assoc).astype(jnp.int32)
+        return means, covs, active, slot_id, ll, out, n_drop
 
 
 def _weighted_pose(poses, log_weights):
