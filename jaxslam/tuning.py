@@ -44,7 +44,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, PyTree
 
 from . import metrics
-from .filters import EKFSLAM, SaveAt, run_filter
+from .filters import EKFSLAM, AbstractFilter, SaveAt, run_filter
 from .models import AbstractMotionModel, AbstractObservationModel, NoiseParams
 from .sim import Measurements, Scenario, SimData, simulate
 
@@ -382,6 +382,50 @@ def innovation_nll(
         checkpoint_every=checkpoint_every,
     )
     return _nll_term(tr)
+
+
+def particle_nll(
+    filt: AbstractFilter,
+    params: ModelParams | NoiseParams,
+    data: SimData | Measurements,
+    *,
+    key: PRNGKeyArray,
+    init_pose: ArrayLike | None = None,
+    init_cov: ArrayLike | None = None,
+    checkpoint_every: int | None | str = "auto",
+) -> Float[Array, ""]:
+    """The negative log of a particle filter's marginal-likelihood estimate
+    ``-log p^(z_1:K)`` (`FastSLAM`: ``sum_k log sum_i W_i w_i``), averaged over the runs of a
+    batch; run ``r`` uses ``jax.random.split(key, runs)[r]`` (common random numbers: a fixed
+    `key` makes the loss a deterministic, differentiable function of the parameters).
+
+    Its gradient is a particle estimate of the score: pathwise through the reparameterised
+    proposal samples and, through resampling, the stop-gradient estimator of Scibior & Wood
+    (2021) (or the soft-resampling gradient, as `FastSLAM`'s `resample_gradient` says). Use it
+    with `fit` as ``loss=lambda f, p, d: particle_nll(f, p, d, key=key)``.
+
+    Arguments as `innovation_nll`, plus `key`.
+    """
+    filt, noise = _resolve(filt, params)
+    meas, _ = _batch(data)
+    R, K = meas.controls.shape[:2]
+    ce = default_checkpoint(K) if checkpoint_every == "auto" else checkpoint_every
+    keys = jax.random.split(key, R)
+
+    def one(m, k):
+        return run_filter(
+            filt,
+            noise,
+            m,
+            init_pose=init_pose,
+            init_cov=init_cov,
+            key=k,
+            saveat=SaveAt(pose=False, info=True),
+            throw=False,
+            checkpoint_every=ce,
+        ).info.loglik
+
+    return -jnp.mean(jnp.sum(jax.vmap(one)(meas, keys), axis=-1))
 
 
 def pose_loss(

@@ -117,6 +117,8 @@ class FastSLAM(AbstractFilter):
     resample_threshold: float = eqx.field(static=True)
     gate_accept: float = eqx.field(static=True)
     gate_new: float = eqx.field(static=True)
+    resample_gradient: Literal["stop_gradient", "soft", "none"] = eqx.field(static=True)
+    soft_alpha: float = eqx.field(static=True)
 
     def __init__(
         self,
@@ -131,6 +133,8 @@ class FastSLAM(AbstractFilter):
         resample_threshold: float = 0.75,
         gate_accept: float = 4.0,
         gate_new: float = 25.0,
+        resample_gradient: Literal["stop_gradient", "soft", "none"] = "stop_gradient",
+        soft_alpha: float = 0.5,
     ):
         """**Arguments:**
 
@@ -150,6 +154,18 @@ class FastSLAM(AbstractFilter):
         - `resample_threshold`: resample when ``N_eff < resample_threshold * P``; in ``(0, 1]``
           (the reference: 0.75).
         - `gate_accept`, `gate_new`: NIS gates as in `EKFSLAM`.
+        - `resample_gradient`: how gradients pass resampling (the ancestor indices are
+          discrete). ``"stop_gradient"`` (default; Scibior & Wood 2021): the forward pass is
+          unchanged, and a resampled particle's log-weight is ``log w_a - stop_gradient(log
+          w_a) - log P``, so the gradient of the log marginal-likelihood estimate
+          (``info.loglik`` summed) is the score-function estimate through resampling plus the
+          pathwise gradient through the proposal samples. ``"soft"`` (Karkus et al. 2018):
+          ancestors drawn from ``q = soft_alpha W + (1 - soft_alpha) / P``, new weights
+          ``W_a / q_a`` (this changes the forward pass: weights are not uniform after
+          resampling). ``"none"``: weights reset to uniform, their gradient dropped (biased;
+          for comparison).
+        - `soft_alpha`: the mixing weight of soft resampling, in ``(0, 1]`` (1: plain
+          resampling, no gradient through it).
         """
         if isinstance(capacity, bool) or not _is_int(capacity) or capacity < 1:
             raise ValueError(f"FastSLAM: capacity must be a positive integer, got {capacity!r}")
@@ -184,6 +200,11 @@ class FastSLAM(AbstractFilter):
         self.resample_threshold = threshold
         self.gate_accept = float(gate_accept)
         self.gate_new = float(gate_new)
+        _check_choice("resample_gradient", resample_gradient, ("stop_gradient", "soft", "none"))
+        if not 0.0 < float(soft_alpha) <= 1.0:
+            raise ValueError(f"FastSLAM: soft_alpha must be in (0, 1], got {soft_alpha!r}")
+        self.resample_gradient = resample_gradient
+        self.soft_alpha = float(soft_alpha)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, capacity: int | None = None, **kwargs) -> FastSLAM:
@@ -315,7 +336,9 @@ class FastSLAM(AbstractFilter):
         lw_prev = state.log_weights
         lw = lw_prev + log_incr
         lse = jax.nn.logsumexp(lw)
-        loglik = lse - jax.nn.logsumexp(lw_prev)
+        # log sum_i W_i w_i: the previous log-weights are normalised in value (after
+        # stop-gradient resampling their gradient is what carries the resampling's score).
+        loglik = lse
         lw = lw - lse
         neff = effective_sample_size(lw)
         best = jnp.argmax(lw).astype(jnp.int32)
@@ -336,14 +359,27 @@ class FastSLAM(AbstractFilter):
 
         # Resample with static shapes: the identity selection when N_eff is large enough.
         do = neff < self.resample_threshold * P
-        anc = _best_first(RESAMPLERS[self.resample](k_res, lw), best)
+        sg = jax.lax.stop_gradient
+        if self.resample_gradient == "soft":
+            a = self.soft_alpha
+            log_q = jnp.logaddexp(math.log(a) + lw, math.log1p(-a) - math.log(P)) if a < 1 else lw
+        else:
+            log_q = lw
+        anc = _best_first(RESAMPLERS[self.resample](k_res, sg(log_q)), best)
         anc = jnp.where(do, anc, jnp.arange(P, dtype=jnp.int32))
         take = lambda a: a[anc]
         poses, means, covs, active, slot_id = jax.tree.map(
             take, (poses, means, covs, active, slot_id)
         )
         origin = state.origin[anc]
-        lw = jnp.where(do, jnp.full_like(lw, -math.log(P)), lw[anc])
+        if self.resample_gradient == "stop_gradient":  # value -log P, gradient d log w_a
+            lw_res = lw[anc] - sg(lw[anc]) - math.log(P)
+        elif self.resample_gradient == "soft":  # importance weights W_a / q_a, normalised
+            lw_res = lw[anc] - log_q[anc]
+            lw_res = lw_res - jax.nn.logsumexp(lw_res)
+        else:
+            lw_res = jnp.full_like(lw, -math.log(P))
+        lw = jnp.where(do, lw_res, lw[anc])
         distinct = jnp.sum(jnp.zeros(P, jnp.int32).at[origin].add(1) > 0).astype(jnp.int32)
 
         new_state = FastSLAMState(
