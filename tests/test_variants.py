@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,6 +79,9 @@ def _observability_nullity(variant, seed=0):
     filt = _filter(motion, sensor, truth, variant)
     P0 = np.diag([0.05, 0.05, math.radians(2.0)]) ** 2
     state = filt.init(noise, truth.poses[0], P0)
+    jit = eqx.filter_jit
+    transition, observation = jit(filt.transition_jacobian), jit(filt.observation_jacobians)
+    predict, update = jit(filt.predict), jit(filt.update)
     M = len(LANDMARKS)
     n = 3 + 2 * M
     blocks, Phi_acc = [], np.eye(n)
@@ -85,17 +89,17 @@ def _observability_nullity(variant, seed=0):
         e = _epoch(meas, k)
         if k >= 2:  # the full-state transition blockdiag(Phi_v, I) of this epoch
             Phi = np.eye(n)
-            Phi[:3, :3] = np.asarray(filt.transition_jacobian(state, e.controls, e.dt))
+            Phi[:3, :3] = np.asarray(transition(state, e.controls, e.dt))
             Phi_acc = Phi @ Phi_acc
-        state = filt.predict(state, noise, e.controls, e.dt)
+        state = predict(state, noise, e.controls, e.dt)
         if k >= 1:  # every landmark is in the map after the first epoch's update
-            Hv, Hf = (np.asarray(a) for a in filt.observation_jacobians(state))
+            Hv, Hf = (np.asarray(a) for a in observation(state))
             H = np.zeros((2 * M, n))
             for j in range(M):
                 H[2 * j : 2 * j + 2, :3] = Hv[j]
                 H[2 * j : 2 * j + 2, 3 + 2 * j : 5 + 2 * j] = Hf[j]
             blocks.append(H @ Phi_acc)
-        state, _ = filt.update(state, noise, e)
+        state, _ = update(state, noise, e)
     O = np.concatenate(blocks)
     sv = np.linalg.svd(O, compute_uv=False)
     return int(np.sum(sv < 1e-9 * sv[0])), sv
