@@ -1,8 +1,6 @@
 """EKF-SLAM against an independent numpy implementation, a closed-form linear-Gaussian
 solution, and the tutorial's convergence properties."""
 
-from typing import ClassVar
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -10,9 +8,9 @@ import jax.random as jr
 import numpy as np
 import numpy_reference as ref
 import pytest
+from linear_models import Relative, Translate
 
 import jaxslam as js
-from jaxslam.models import AbstractMotionModel, AbstractObservationModel
 
 WB, DT = 4.0, 0.025
 Q = np.diag([0.3**2, np.deg2rad(3.0) ** 2])
@@ -155,33 +153,6 @@ def test_full_run_equals_numpy_reference(webmap, association):
 
 
 # -- linear-Gaussian case --------------------------------------------------------------------
-
-
-class Translate(AbstractMotionModel):
-    """Linear motion: the position integrates a velocity control; the heading is fixed."""
-
-    control_dim: ClassVar[int] = 2
-
-    def __call__(self, pose, control, dt):
-        return pose + dt * jnp.stack([control[0], control[1], jnp.zeros_like(dt)])
-
-
-class Relative(AbstractObservationModel):
-    """Linear observation: landmark position relative to the vehicle, world-aligned."""
-
-    obs_dim: ClassVar[int] = 2
-
-    def __call__(self, pose, landmark):
-        return landmark - pose[:2]
-
-    def residual(self, z, z_pred):
-        return z - z_pred
-
-    def inverse(self, pose, z):
-        return pose[:2] + z
-
-    def visible(self, pose, landmarks):
-        return jnp.ones(landmarks.shape[0], bool)
 
 
 def linear_problem(K=40, N=3, seed=0):

@@ -9,46 +9,16 @@ resampling estimator (Scibior & Wood 2021) the particle score matches the exact 
 
 from __future__ import annotations
 
-from typing import ClassVar
-
 import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 import pytest
+from linear_models import Relative, Translate
 
 import jaxslam as js
-from jaxslam.models import AbstractMotionModel, AbstractObservationModel
 
 DT = 0.1
-
-
-class Translate(AbstractMotionModel):
-    """Linear motion: the position integrates a velocity control; the heading is fixed."""
-
-    control_dim: ClassVar[int] = 2
-
-    def __call__(self, pose, control, dt):
-        return pose + dt * jnp.stack([control[0], control[1], jnp.zeros_like(dt)])
-
-
-class Relative(AbstractObservationModel):
-    """Linear observation: the landmark's position relative to the vehicle (identity in the
-    landmark, minus identity in the position)."""
-
-    obs_dim: ClassVar[int] = 2
-
-    def __call__(self, pose, landmark):
-        return landmark - pose[:2]
-
-    def residual(self, z, z_pred):
-        return z - z_pred
-
-    def inverse(self, pose, z):
-        return pose[:2] + z
-
-    def visible(self, pose, landmarks):
-        return jnp.ones(landmarks.shape[0], bool)
 
 
 def _problem(K=15, N=3, seed=0):
