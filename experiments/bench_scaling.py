@@ -22,76 +22,14 @@ import argparse
 import json
 import os
 import pathlib
-import time
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import jax.random as jr  # noqa: E402
-
 import jaxslam as js  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
-
-
-def _best_of(fn, *args, repeat=3):
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def copy_bandwidth(shape, passes: int = 20) -> float:
-    """Bytes per second of a fused read-modify-write pass over a float64 array of `shape`
-    (`passes` of them in one compiled loop, so call overhead does not count)."""
-    x = jnp.ones(shape)
-    f = jax.jit(lambda a: jax.lax.fori_loop(0, passes, lambda i, b: b * 1.0000001 + 1e-9, a))
-    t = _best_of(f, x)
-    return passes * 2 * x.size * 8 / t
-
-
-def measure(scn, capacity: int, runs: int, epochs: int) -> dict:
-    ekf = js.EKFSLAM.from_scenario(scn, capacity=capacity, association="nn")
-    keys = jr.split(jr.key(0), runs)
-    data = jax.vmap(js.simulate, (0, None))(keys, scn)
-    meas = jax.tree.map(lambda a: a[:, :epochs], data.measurements)
-    noise = scn.noise()
-
-    def run(m):
-        tr = js.run_filter(ekf, noise, m, saveat=js.SaveAt(pose=True, info=False), throw=False)
-        return tr.pose, tr.final_state.active.sum()
-
-    fn = jax.jit(jax.vmap(run))
-    t0 = time.perf_counter()
-    compiled = fn.lower(meas).compile()
-    compile_s = time.perf_counter() - t0
-    mem = compiled.memory_analysis()
-    peak = None
-    if mem is not None:
-        peak = int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes)
-    t = _best_of(compiled, meas, repeat=2)
-    n = 3 + 2 * capacity
-    rate = runs * epochs / t
-    bw = copy_bandwidth((runs, n, n))
-    achieved = 16 * n * n * rate
-    return {
-        "capacity": capacity,
-        "state_dim": n,
-        "runs": runs,
-        "epochs": epochs,
-        "compile_seconds": compile_s,
-        "seconds": t,
-        "run_epochs_per_second": rate,
-        "xla_peak_bytes": peak,
-        "covariance_bytes_per_second": achieved,
-        "pass_bandwidth_bytes_per_second": bw,
-        "roofline_fraction": achieved / bw,
-    }
 
 
 def main(argv=None):
@@ -113,7 +51,7 @@ def main(argv=None):
     )
     for cap in args.capacity:
         for runs in args.runs:
-            r = measure(scn, cap, runs, args.epochs)
+            r = js.bench.capacity_row(scn, cap, runs, args.epochs)
             rows.append(r)
             peak = "-" if r["xla_peak_bytes"] is None else f"{r['xla_peak_bytes'] / 2**20:.1f}"
             print(

@@ -5,6 +5,7 @@ The library never changes JAX's configuration: enable float64 yourself
 """
 
 from . import (
+    bench as bench,
     data as data,
     filters as filters,
     io as io,

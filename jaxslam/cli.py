@@ -504,6 +504,56 @@ def _tune_log(args) -> int:
     return 0 if r["success"] else 1
 
 
+def cmd_bench(args) -> int:
+    import jax
+
+    from . import __version__, bench
+    from ._io import write_json
+
+    scenario = _build_scenario(args)
+    device = jax.devices()[0]
+    print(
+        f"jaxslam {__version__} on {device.platform} ({device.device_kind}), "
+        f"{os.cpu_count()} CPU cores, {'float32' if args.float32 else 'float64'}"
+    )
+    mc = bench.montecarlo_rates(scenario, args.runs)
+    print(f"Monte Carlo main job ({scenario.num_epochs} epochs, NN association):")
+    print(f"{'runs':>6} {'compile s':>10} {'run s':>8} {'run-epochs/s':>13}")
+    for r in mc:
+        print(
+            f"{r['runs']:>6} {r['compile_seconds']:>10.2f} {r['run_seconds']:>8.2f} "
+            f"{r['run_epochs_per_second']:>13,.0f}"
+        )
+    rows = []
+    print(f"Capacity scaling ({args.epochs} epochs, vmapped run_filter):")
+    print(
+        f"{'capacity':>8} {'n':>5} {'runs':>5} {'compile s':>9} {'run-epochs/s':>13} "
+        f"{'XLA peak MB':>11} {'roofline':>8}"
+    )
+    for cap in args.capacity:
+        for runs in args.capacity_runs:
+            r = bench.capacity_row(scenario, cap, runs, min(args.epochs, scenario.num_epochs))
+            rows.append(r)
+            peak = "-" if r["xla_peak_bytes"] is None else f"{r['xla_peak_bytes'] / 2**20:.1f}"
+            print(
+                f"{cap:>8} {r['state_dim']:>5} {runs:>5} {r['compile_seconds']:>9.2f} "
+                f"{r['run_epochs_per_second']:>13,.0f} {peak:>11} {r['roofline_fraction']:>8.0%}"
+            )
+    out = {
+        "jaxslam_version": __version__,
+        "device": {"platform": device.platform, "kind": device.device_kind},
+        "cpu_count": os.cpu_count(),
+        "dtype": "float32" if args.float32 else "float64",
+        "scenario": scenario.config,
+        "montecarlo": mc,
+        "capacity_scaling": rows,
+    }
+    os.makedirs(args.out, exist_ok=True)
+    write_json(os.path.join(args.out, "bench.json"), out)
+    print(f"-> {args.out}/bench.json")
+    return 0
+
+
 def cmd_convert(args) -> int:
     from .replay import convert_victoria_park
 
@@ -610,6 +660,21 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--max-steps", type=int, default=100)
     tu.add_argument("--out", default="tune_out")
     tu.set_defaults(func=cmd_tune)
+
+    be = sub.add_parser(
+        "bench",
+        help="benchmark: Monte Carlo throughput, compile time, capacity scaling, roofline",
+        description="Timings of this machine, measured side by side in one process (the "
+        "numpy comparison is experiments/bench_montecarlo.py). Writes OUT/bench.json.",
+    )
+    _scenario_args(be)
+    be.add_argument("--runs", type=int, nargs="+", default=[1, 10, 100, 1000])
+    be.add_argument("--capacity", type=int, nargs="+", default=[35, 100, 300, 1000])
+    be.add_argument("--capacity-runs", type=int, nargs="+", default=[1, 100])
+    be.add_argument("--epochs", type=int, default=50, help="epochs of the capacity study")
+    be.add_argument("--float32", action="store_true", help="compute in float32")
+    be.add_argument("--out", default="bench_out")
+    be.set_defaults(func=cmd_bench)
 
     co = sub.add_parser("convert", help="convert a dataset to the generic log format")
     co.add_argument("dataset", choices=["victoria-park"])

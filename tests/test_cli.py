@@ -197,3 +197,19 @@ def test_filter_flags_build_the_variant(argv, expect):
 def test_variant_options_are_checked():
     with pytest.raises(SystemExit, match="--iterations goes with --filter iekf"):
         main(["montecarlo", "--filter", "ekf", "--iterations", "3", "--runs", "1"])
+
+
+def test_bench_writes_a_complete_report(tmp_path):
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
+    cfg = tmp_path / "small.json"
+    cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
+    out = tmp_path / "bench"
+    argv = ["bench", "--config", str(cfg), "--runs", "2", "--capacity", "8"]
+    assert main([*argv, "--capacity-runs", "3", "--epochs", "4", "--out", str(out)]) == 0
+    b = json.loads((out / "bench.json").read_text())
+    (mc,) = b["montecarlo"]
+    assert mc["runs"] == 2 and mc["run_epochs_per_second"] > 0 and mc["compile_seconds"] > 0
+    (row,) = b["capacity_scaling"]
+    assert row["state_dim"] == 19 and row["runs"] == 3 and row["epochs"] == 4
+    assert row["xla_peak_bytes"] is None or row["xla_peak_bytes"] > 3 * 19 * 19 * 8
+    assert 0 < row["roofline_fraction"] < 100 and b["dtype"] == "float64"
