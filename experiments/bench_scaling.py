@@ -19,7 +19,6 @@ Writes ``bench_scaling.json`` into ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 
@@ -63,9 +62,10 @@ def main(argv=None):
                 flush=True,
             )
     os.makedirs(args.out, exist_ok=True)
-    with js.io.atomic_path(os.path.join(args.out, "bench_scaling.json")) as tmp:
-        with open(tmp, "w") as f:
-            json.dump({"device": jax.devices()[0].platform, "rows": rows}, f, indent=2)
+    js.io.write_json(
+        os.path.join(args.out, "bench_scaling.json"),
+        {"device": jax.devices()[0].platform, "rows": rows},
+    )
 
 
 if __name__ == "__main__":

@@ -54,14 +54,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxslam as js  # noqa: E402
+import jaxslam.plot as jplot  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
-
-
-def save(fig, path):
-    with js.io.atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
 
 
 def run_case(scn, data, linearization, pose0, P0):
@@ -253,7 +248,7 @@ def main(argv=None):
     )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
-    save(fig, os.path.join(args.out, "landmark_std.png"))
+    jplot.save(fig, os.path.join(args.out, "landmark_std.png"))
 
     # -- figure 2: every landmark relative to its bound, every case ----------------------------------
     nc = len(cases)
@@ -276,7 +271,7 @@ def main(argv=None):
         "(one line per landmark)",
         fontsize=10,
     )
-    save(fig, os.path.join(args.out, "bound_ratio.png"))
+    jplot.save(fig, os.path.join(args.out, "bound_ratio.png"))
 
     # -- figure 3: determinants --------------------------------------------------------------------
     fig, axs = plt.subplots(1, 3, figsize=(16, 4.8))
@@ -303,7 +298,7 @@ def main(argv=None):
         ax.set_xlabel("time (s)")
         ax.set_ylabel("log det (natural log of m^(2 x landmarks))")
         ax.grid(alpha=0.3)
-    save(fig, os.path.join(args.out, "determinants.png"))
+    jplot.save(fig, os.path.join(args.out, "determinants.png"))
 
     # -- figure 4: correlations --------------------------------------------------------------------
     k_early = int(min(A["first"][min(n - 1, max(n // 3, 1))], K - 1))
@@ -351,7 +346,7 @@ def main(argv=None):
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6.5, ncol=2, loc="lower right")
-    save(fig, os.path.join(args.out, "correlation.png"))
+    jplot.save(fig, os.path.join(args.out, "correlation.png"))
 
     # -- table -------------------------------------------------------------------------------------
     total = time.perf_counter() - t_all
@@ -480,9 +475,7 @@ def main(argv=None):
         "![landmark std](landmark_std.png)\n![bound ratio](bound_ratio.png)\n"
         "![determinants](determinants.png)\n![correlation](correlation.png)\n"
     )
-    with js.io.atomic_path(os.path.join(args.out, "results.md")) as tmp:
-        with open(tmp, "w") as f:
-            f.write(text)
+    js.io.write_text(os.path.join(args.out, "results.md"), text)
     print(text)
     print(f"total wall time {total:.1f} s")
 

@@ -46,6 +46,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxslam as js  # noqa: E402
+import jaxslam.plot as jplot  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 LABELS = {
@@ -209,9 +210,7 @@ def main(argv=None):
     )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, ncol=2)
-    with js.io.atomic_path(os.path.join(args.out, "nees.png")) as tmp:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
+    jplot.save(fig, os.path.join(args.out, "nees.png"))
 
     fig, axs = plt.subplots(1, 2, figsize=(15, 5))
     for i, (v, r) in enumerate(studies.items()):
@@ -229,9 +228,7 @@ def main(argv=None):
         ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
-    with js.io.atomic_path(os.path.join(args.out, "heading.png")) as tmp:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
+    jplot.save(fig, os.path.join(args.out, "heading.png"))
 
     # -- text --------------------------------------------------------------------------------------
     def verdict(v):
@@ -266,9 +263,7 @@ def main(argv=None):
         "(Huang et al. 2008) and the ideal EKF are much better.\n\n"
         "![NEES](nees.png)\n![heading](heading.png)\n"
     )
-    with js.io.atomic_path(os.path.join(args.out, "results.md")) as tmp:
-        with open(tmp, "w") as f:
-            f.write(text)
+    js.io.write_text(os.path.join(args.out, "results.md"), text)
     with js.io.atomic_path(os.path.join(args.out, "results.json")) as tmp:
         with open(tmp, "w") as f:
             json.dump(

@@ -30,6 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxslam as js  # noqa: E402
+import jaxslam.plot as jplot  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -169,9 +170,7 @@ def report(out, t, series, runs, loops, total, band):
         ax.set_title(
             f"{runs} runs, {loops} loop(s) of the reference map, known association", fontsize=9
         )
-        with js.io.atomic_path(os.path.join(out, fname)) as tmp:
-            fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-        plt.close(fig)
+        jplot.save(fig, os.path.join(out, fname))
 
     particles = lambda name: int(name.split(", ")[1].split()[0])
     figure(
@@ -233,9 +232,7 @@ def report(out, t, series, runs, loops, total, band):
         + "\n".join(rows)
         + "\n\n![NEES](nees.png)\n![RMSE](rmse.png)\n![N_eff](neff.png)\n![ancestors](ancestors.png)\n"
     )
-    with js.io.atomic_path(os.path.join(out, "results.md")) as tmp:
-        with open(tmp, "w") as f:
-            f.write(text)
+    js.io.write_text(os.path.join(out, "results.md"), text)
     print(text)
 
 

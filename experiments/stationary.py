@@ -44,6 +44,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxslam as js  # noqa: E402
+import jaxslam.plot as jplot  # noqa: E402
 
 STEPS = 8  # control steps per epoch
 DT = 0.025  # s
@@ -196,9 +197,7 @@ def main(argv=None):
         "heading variance relative to its initial value (1 = no information)", fontsize=9
     )
     axs[1].legend(fontsize=8)
-    with js.io.atomic_path(os.path.join(args.out, "heading.png")) as tmp:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
+    jplot.save(fig, os.path.join(args.out, "heading.png"))
 
     # -- NEES ------------------------------------------------------------------------------------
     bands = {}
@@ -220,9 +219,7 @@ def main(argv=None):
     )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    with js.io.atomic_path(os.path.join(args.out, "nees.png")) as tmp:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
+    jplot.save(fig, os.path.join(args.out, "nees.png"))
 
     # -- table -----------------------------------------------------------------------------------
     total = time.perf_counter() - t_all
@@ -281,9 +278,7 @@ def main(argv=None):
         "the truth (ideal) keeps the unobservable directions unobservable.\n\n"
         "![heading](heading.png)\n![NEES](nees.png)\n"
     )
-    with js.io.atomic_path(os.path.join(args.out, "results.md")) as tmp:
-        with open(tmp, "w") as f:
-            f.write(text)
+    js.io.write_text(os.path.join(args.out, "results.md"), text)
     print(text)
     print(f"total wall time {total:.1f} s")
 

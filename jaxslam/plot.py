@@ -13,7 +13,9 @@ import numpy as np  # noqa: E402
 from ._io import atomic_path  # noqa: E402
 
 
-def _save(fig, path):
+def save(fig, path) -> None:
+    """Write `fig` atomically (format from the extension, PNG by default, 120 dpi) and close
+    it."""
     with atomic_path(path) as tmp:
         fig.savefig(
             tmp, dpi=120, bbox_inches="tight", format=os.path.splitext(path)[1][1:] or "png"
@@ -33,7 +35,7 @@ def nees(times, anees, band, path, *, title="Average pose NEES", label="filter",
     ax.set_title(title)
     ax.legend(loc="upper left")
     ax.grid(alpha=0.3, which="both")
-    _save(fig, path)
+    save(fig, path)
 
 
 def ellipse_points(mean, cov, nsigma=2.0, n=48):
@@ -84,4 +86,4 @@ def slam_map(
     ax.set_title(title + " (ellipses: 2 sigma)" if est_covs is not None else title)
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
-    _save(fig, path)
+    save(fig, path)

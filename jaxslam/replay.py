@@ -185,18 +185,18 @@ def replay(
 def _setup(
     log,
     *,
-    filter,
-    association,
-    capacity,
-    gate_accept,
-    gate_new,
-    update,
-    max_steps,
-    min_range,
-    max_range,
-    noise,
-    num_particles,
-    seed,
+    filter="ekf",
+    association="nn",
+    capacity=None,
+    gate_accept=None,
+    gate_new=None,
+    update="batch",
+    max_steps=None,
+    min_range=None,
+    max_range=None,
+    noise=None,
+    num_particles=100,
+    seed=0,
 ):
     """The log, filter, noise, epochs, key, initial pose and covariance and the resolved
     settings of a replay (shared by `replay` and `tune_log`)."""
@@ -585,19 +585,7 @@ def tune_log(
     if seconds is not None and not seconds > 0:
         raise ValueError(f"tune_log: seconds must be > 0, got {seconds}")
     log, filt, params, ep, _, pose0, cov0, st = _setup(
-        log_dir,
-        filter="ekf",
-        association=association,
-        capacity=capacity,
-        gate_accept=None,
-        gate_new=None,
-        update="batch",
-        max_steps=None,
-        min_range=None,
-        max_range=None,
-        noise=None,
-        num_particles=1,
-        seed=0,
+        log_dir, association=association, capacity=capacity
     )
     t = np.asarray(ep.t)
     K = len(t) if seconds is None else int(np.searchsorted(t, t[0] + seconds, side="right"))

@@ -293,26 +293,30 @@ def _resolve(filt, params):
     raise TypeError(f"tuning: params must be ModelParams or NoiseParams, got {type(params)}")
 
 
-def _traces(filt, params, data, *, pose, init_pose, init_cov, checkpoint_every):
+def _traces(filt, params, data, *, pose, init_pose, init_cov, checkpoint_every, key=None):
+    """The batch's traces; a filter that samples runs run ``r`` with
+    ``jax.random.split(key, runs)[r]``."""
     filt, noise = _resolve(filt, params)
     meas, truth = _batch(data)
-    K = meas.controls.shape[1]
+    R, K = meas.controls.shape[:2]
     ce = default_checkpoint(K) if checkpoint_every == "auto" else checkpoint_every
     saveat = SaveAt(pose=pose, info=True)
+    keys = None if key is None else jr.split(key, R)
 
-    def one(m):
+    def one(m, k):
         return run_filter(
             filt,
             noise,
             m,
             init_pose=init_pose,
             init_cov=init_cov,
+            key=k,
             saveat=saveat,
             throw=False,
             checkpoint_every=ce,
         )
 
-    return jax.vmap(one)(meas), truth
+    return jax.vmap(one)(meas, keys), truth
 
 
 def _need_truth(truth, name):
@@ -406,26 +410,17 @@ def particle_nll(
 
     Arguments as `innovation_nll`, plus `key`.
     """
-    filt, noise = _resolve(filt, params)
-    meas, _ = _batch(data)
-    R, K = meas.controls.shape[:2]
-    ce = default_checkpoint(K) if checkpoint_every == "auto" else checkpoint_every
-    keys = jax.random.split(key, R)
-
-    def one(m, k):
-        return run_filter(
-            filt,
-            noise,
-            m,
-            init_pose=init_pose,
-            init_cov=init_cov,
-            key=k,
-            saveat=SaveAt(pose=False, info=True),
-            throw=False,
-            checkpoint_every=ce,
-        ).info.loglik
-
-    return -jnp.mean(jnp.sum(jax.vmap(one)(meas, keys), axis=-1))
+    tr, _ = _traces(
+        filt,
+        params,
+        data,
+        pose=False,
+        init_pose=init_pose,
+        init_cov=init_cov,
+        checkpoint_every=checkpoint_every,
+        key=key,
+    )
+    return _nll_term(tr)
 
 
 def pose_loss(
@@ -1133,4 +1128,4 @@ def plot_tuning(
     a2.grid(alpha=0.3, which="both")
     if title:
         fig.suptitle(title)
-    plot._save(fig, path)
+    plot.save(fig, path)

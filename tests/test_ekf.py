@@ -5,6 +5,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
+import linear_models
 import numpy as np
 import numpy_reference as ref
 import pytest
@@ -156,26 +157,10 @@ def test_full_run_equals_numpy_reference(webmap, association):
 
 
 def linear_problem(K=40, N=3, seed=0):
-    rng = np.random.default_rng(seed)
-    S = 8
-    u = rng.normal(size=(K, S, 2)) + [1.0, 0.0]
-    lm = rng.uniform(-10, 10, size=(N, 2))
+    """8 steps of 0.025 s per epoch, landmark j first seen at epoch 3j."""
     q, r = np.array([0.2, 0.1]), np.array([0.3, 0.25])
-    p = np.zeros(2)
-    z, valid = np.zeros((K, N, 2)), np.zeros((K, N), bool)
-    for k in range(K):
-        p = p + DT * (u[k] + rng.normal(size=(S, 2)) * q).sum(0)  # truth with process noise
-        for j in range(N):
-            if k >= j * 3:  # landmark j first seen at epoch 3j
-                z[k, j] = lm[j] - p + rng.normal(size=2) * r
-                valid[k, j] = True
-    meas = js.Measurements(
-        controls=jnp.asarray(u),
-        dt=jnp.full((K, S), DT),
-        z=jnp.asarray(z),
-        valid=jnp.asarray(valid),
-        ids=jnp.asarray(np.where(valid, np.arange(N), -1), jnp.int32),
-        heading=jnp.zeros(K),
+    meas, u, z, valid = linear_models.linear_problem(
+        K, N, seed, steps=8, dt=DT, q=q, r=r, half_width=10.0, stagger=3
     )
     return meas, u, z, valid, q, r
 

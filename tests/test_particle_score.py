@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 import pytest
-from linear_models import Relative, Translate
+from linear_models import Relative, Translate, linear_problem
 
 import jaxslam as js
 
@@ -22,26 +22,9 @@ DT = 0.1
 
 
 def _problem(K=15, N=3, seed=0):
-    rng = np.random.default_rng(seed)
-    S = 2
-    q, r = np.array([0.4, 0.3]), np.array([0.3, 0.25])
-    u = rng.normal(size=(K, S, 2)) + [1.0, 0.0]
-    lm = rng.uniform(-5, 5, size=(N, 2))
-    p = np.zeros(2)
-    z, valid = np.zeros((K, N, 2)), np.zeros((K, N), bool)
-    for k in range(K):
-        p = p + DT * (u[k] + rng.normal(size=(S, 2)) * q).sum(0)
-        for j in range(N):
-            z[k, j] = lm[j] - p + rng.normal(size=2) * r
-            valid[k, j] = True
-    meas = js.Measurements(
-        controls=jnp.asarray(u),
-        dt=jnp.full((K, S), DT),
-        z=jnp.asarray(z),
-        valid=jnp.asarray(valid),
-        ids=jnp.asarray(np.where(valid, np.arange(N), -1), jnp.int32),
-        heading=jnp.zeros(K),
-    )
+    """2 steps of 0.1 s per epoch, every landmark seen from the start."""
+    q, r = [0.4, 0.3], [0.3, 0.25]
+    meas, *_ = linear_problem(K, N, seed, steps=2, dt=DT, q=q, r=r, half_width=5.0)
     return meas, js.NoiseParams.from_std(control=q, obs=r), N
 
 

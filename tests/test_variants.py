@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from linear_models import Relative, Translate, linear_problem
 
 import jaxslam as js
 
@@ -135,6 +136,27 @@ def test_iekf_one_iteration_is_the_ekf_and_more_iterations_differ():
     np.testing.assert_array_equal(a.pose, b.pose)
     np.testing.assert_array_equal(a.final_state.cov, b.final_state.cov)
     assert np.abs(np.asarray(a.pose) - np.asarray(c.pose)).max() > 1e-6
+
+
+def test_iekf_on_a_linear_model_is_the_ekf():
+    """Gauss-Newton on a linear model converges in one step, so every further IEKF iterate
+    must land on the same point: this fails if the iterate's innovation ``z - h(x_i) -
+    H (x - x_i)`` is wrong (with ``iterations=1`` that term is never exercised)."""
+    meas, *_ = linear_problem(
+        30, 3, 0, steps=4, dt=DT, q=[0.2, 0.1], r=[0.3, 0.25], half_width=10.0, stagger=2
+    )
+    noise = js.NoiseParams.from_std(control=[0.2, 0.1], obs=[0.3, 0.25])
+    runs = {
+        it: js.run_filter(
+            js.EKFSLAM(Translate(), Relative(), 3, association="known", iterations=it),
+            noise,
+            meas,
+        )
+        for it in (1, 4)
+    }
+    np.testing.assert_allclose(runs[4].final_state.mean, runs[1].final_state.mean, atol=1e-10)
+    np.testing.assert_allclose(runs[4].final_state.cov, runs[1].final_state.cov, atol=1e-12)
+    np.testing.assert_allclose(runs[4].info.loglik, runs[1].info.loglik, atol=1e-9)
 
 
 @pytest.mark.parametrize("mode", ["batch", "sequential"])

@@ -98,6 +98,13 @@ class IdealTruth(eqx.Module):
         """The true course and map of a simulated scenario."""
         return cls(scenario.course_poses, scenario.landmarks)
 
+    def landmarks_of(self, ids: Int[Array, " k"], fallback: Float[Array, "k 2"]) -> Array:
+        """The true positions of landmarks `ids`; `fallback` where an id is unknown (< 0) or
+        not in the truth."""
+        L = self.landmarks.shape[0]
+        known = (ids >= 0) & (ids < L)
+        return jnp.where(known[:, None], self.landmarks[jnp.clip(ids, 0, L - 1)], fallback)
+
 
 class EKFState(eqx.Module):
     """EKF-SLAM state: ``mean = (x, y, phi, m_0x, m_0y, ...)`` of size ``3 + 2N`` and its
@@ -486,13 +493,8 @@ class EKFSLAM(AbstractFilter):
         lin = state.lin
         if self.linearization == "fej":
             return lin.pose, lin.landmarks
-        truth = self.truth
         est = state.mean[3:].reshape(self.capacity, 2)
-        ids = state.slot_id
-        L = truth.landmarks.shape[0]
-        known = (ids >= 0) & (ids < L)
-        lm = jnp.where(known[:, None], truth.landmarks[jnp.clip(ids, 0, L - 1)], est)
-        return truth.poses[lin.step], lm
+        return self.truth.poses[lin.step], self.truth.landmarks_of(state.slot_id, est)
 
     def _predict_observations(self, mean, points=None):
         """Predicted observations of every slot at `mean`, Jacobians at `points`."""
@@ -653,11 +655,7 @@ class EKFSLAM(AbstractFilter):
         if points is not None:
             # The landmark is carried rigidly with the pose: G_v = [I, J (m - p)], taken between
             # the pose's and the landmark's first estimates (FEJ) or true values (ideal).
-            m_lin = m_new
-            if truth is not None:
-                L = truth.landmarks.shape[0]
-                known = (ids >= 0) & (ids < L)
-                m_lin = jnp.where(known[:, None], truth.landmarks[jnp.clip(ids, 0, L - 1)], m_new)
+            m_lin = m_new if truth is None else truth.landmarks_of(ids, m_new)
             Gv = jax.vmap(lambda m: rigid_jacobian(points[0], m)[:2])(m_lin)
         Gv = jnp.where(do[:, None, None], Gv, 0.0)
         Gz = jnp.where(do[:, None, None], Gz, 0.0)
