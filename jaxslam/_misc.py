@@ -48,3 +48,51 @@ def chol_solve_lower(L: Array, b: Array) -> Array:
 def default_float():
     """The floating dtype JAX uses by default (float64 when x64 is enabled)."""
     return jnp.zeros(()).dtype
+
+
+# Cholesky factors and triangular solves of the small matrices filters meet every epoch (the
+# 2k x 2k innovation covariance of k observations). Up to `SMALL_MATRIX` rows they are
+# unrolled into elementwise arithmetic, which XLA fuses with its neighbours; LAPACK custom
+# calls would be one library call per matrix of a vmapped batch. Larger sizes use LAPACK.
+SMALL_MATRIX = 8
+
+
+def cholesky(A: Array) -> Array:
+    """Lower Cholesky factor of the symmetric positive-definite ``A`` ``(..., m, m)`` (NaN
+    where it is not positive definite, as `jnp.linalg.cholesky`)."""
+    m = A.shape[-1]
+    if m > SMALL_MATRIX:
+        return jnp.linalg.cholesky(A)
+    L = [[None] * m for _ in range(m)]
+    for j in range(m):
+        s = A[..., j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        L[j][j] = jnp.sqrt(s)
+        for i in range(j + 1, m):
+            t = A[..., i, j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t / L[j][j]
+    zero = jnp.zeros_like(A[..., 0, 0])
+    return jnp.stack(
+        [jnp.stack([L[i][j] if j <= i else zero for j in range(m)], axis=-1) for i in range(m)],
+        axis=-2,
+    )
+
+
+def solve_lower(L: Array, B: Array) -> Array:
+    """``L^-1 B`` for a lower-triangular ``L`` ``(m, m)`` and ``B`` ``(m,)`` or ``(m, r)``
+    (forward substitution, unrolled up to `SMALL_MATRIX` rows)."""
+    m = L.shape[-1]
+    if m > SMALL_MATRIX:
+        import jax.scipy.linalg as jsl
+
+        return jsl.solve_triangular(L, B, lower=True)
+    rows = []
+    for i in range(m):
+        t = B[i]
+        for k in range(i):
+            t = t - L[i, k] * rows[k]
+        rows.append(t / L[i, i])
+    return jnp.stack(rows)

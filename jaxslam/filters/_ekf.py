@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jaxtyping import Array, Bool, Float, Int
 
-from .._misc import symmetrize, wrap_angle
+from .._misc import cholesky, solve_lower, symmetrize, wrap_angle
 from .._solution import RESULTS
 from ..models import AbstractMotionModel, RangeBearing
 from ..models._base import rigid_jacobian
@@ -33,12 +33,37 @@ _LOG_2PI = math.log(2 * math.pi)
 _DOWNDATE_BLOCK = 4
 
 
+def _matmul3(a, b):
+    """``a @ b`` for small trailing matrices, written as a sum of broadcast products (XLA
+    fuses it with its neighbours, where a ``dot`` would be a library call of its own)."""
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., :, j, None] * b[..., None, j, :]
+    return out
+
+
+@jax.custom_vjp
 def _outer_downdate(P, W):
     """``P - W W^T`` as a sum of outer products: one fused pass, exactly symmetric (the products
-    ``w_i w_j`` and ``w_j w_i`` are the same number)."""
+    ``w_i w_j`` and ``w_j w_i`` are the same number).
+
+    Reverse mode: ``dW = -(G + G^T) W`` for the cotangent ``G``, one pass to form ``G + G^T``
+    and one matrix product (autodiff of the sum would read ``G`` twice per column of ``W``).
+    """
     for c in range(W.shape[1]):
         P = P - W[:, c, None] * W[None, :, c]
     return P
+
+
+def _outer_downdate_fwd(P, W):
+    return _outer_downdate(P, W), W
+
+
+def _outer_downdate_bwd(W, g):
+    return g, -((g + g.T) @ W)
+
+
+_outer_downdate.defvjp(_outer_downdate_fwd, _outer_downdate_bwd)
 
 
 def _downdate(P, W, upd):
@@ -58,6 +83,30 @@ def _downdate(P, W, upd):
         Wb = W[:, 2 * start : 2 * min(start + B, k)]
         P = jax.lax.cond(jnp.any(upd[start : start + B]), _outer_downdate, lambda P, W: P, P, Wb)
     return P
+
+
+@jax.custom_vjp
+def _set_rows_and_columns(P, idx, rows):
+    """``P`` with rows ``idx`` set to `rows` ``(r, n)`` and columns ``idx`` to ``rows^T``
+    (indices ``>= n`` are dropped; the indices are distinct). The same as two scatter-sets, but
+    reverse mode keeps only `idx`: JAX's generic scatter-set gradient stores a mask the size of
+    ``P`` for every call, i.e. ``O(n^2)`` per epoch of a differentiated run."""
+    return P.at[idx, :].set(rows, mode="drop").at[:, idx].set(rows.T, mode="drop")
+
+
+def _set_rows_and_columns_fwd(P, idx, rows):
+    return _set_rows_and_columns(P, idx, rows), idx
+
+
+def _set_rows_and_columns_bwd(idx, g):
+    g_rows_t = g.at[:, idx].get(mode="fill", fill_value=0.0)  # (n, r): from the column set
+    g = g.at[:, idx].set(0.0, mode="drop")
+    g_rows = g.at[idx, :].get(mode="fill", fill_value=0.0)  # (r, n): from the row set
+    g = g.at[idx, :].set(0.0, mode="drop")
+    return g, None, g_rows + g_rows_t.T
+
+
+_set_rows_and_columns.defvjp(_set_rows_and_columns_fwd, _set_rows_and_columns_bwd)
 
 
 class Linearization(eqx.Module):
@@ -369,8 +418,8 @@ class EKFSLAM(AbstractFilter):
                 x_true = truth.poses[k]
                 _, Fu = motion.jacobians(x_true, u, h)
                 Fx = motion.transition_jacobian(x_true, truth.poses[k + 1])
-            Pvv = Fx @ Pvv @ Fx.T + Fu @ Q @ Fu.T
-            return (xn, Pvv, Fx @ Phi, xn, k + 1), None
+            Pvv = _matmul3(_matmul3(Fx, Pvv), Fx.T) + _matmul3(_matmul3(Fu, Q), Fu.T)
+            return (xn, Pvv, _matmul3(Fx, Phi), xn, k + 1), None
 
         P = state.cov
         eye = jnp.eye(3, dtype=P.dtype)
@@ -576,10 +625,10 @@ class EKFSLAM(AbstractFilter):
                 "mab,mbkc->makc", Hf, PHt[cols]
             )
             S = symmetrize(HPHt.reshape(2 * k, 2 * k) + R_blocks)
-            L = jnp.linalg.cholesky(S)
+            L = cholesky(S)
             PHt = PHt.reshape(n, 2 * k)
-            W1 = jsl.solve_triangular(L, PHt.T, lower=True).T  # P H^T L^-T
-            v = jsl.solve_triangular(L, nu.reshape(-1), lower=True)
+            W1 = solve_lower(L, PHt.T).T  # P H^T L^-T
+            v = solve_lower(L, nu.reshape(-1))
             return Hv, Hf, PHt, L, W1, v
 
         def corrected(W1, v):
@@ -667,7 +716,7 @@ class EKFSLAM(AbstractFilter):
         D = symmetrize(D.reshape(2 * M, 2 * M))
         idx = (3 + 2 * slot[:, None] + jnp.arange(2)).reshape(-1)  # >= n where not added
         rows = rows.at[:, idx].add(D, mode="drop")
-        cov = cov.at[idx, :].set(rows, mode="drop").at[:, idx].set(rows.T, mode="drop")
+        cov = _set_rows_and_columns(cov, idx, rows)
         mean = mean.at[idx].set(m_new.reshape(-1), mode="drop")
         active = state.active.at[slot].set(True, mode="drop")
         slot_id = state.slot_id.at[slot].set(ids, mode="drop")
