@@ -445,6 +445,8 @@ def cmd_tune(args) -> int:
 
     if args.log is not None:
         return _tune_log(args)
+    if args.fit_noise != "all" or args.log_config is not None:
+        raise SystemExit("jaxslam: error: --fit-noise and --log-config need a LOG folder")
     if args.seconds is not None:
         raise SystemExit("jaxslam: error: --seconds goes with a LOG to tune on")
     scenario = _build_scenario(args)
@@ -491,6 +493,8 @@ def _tune_log(args) -> int:
         association=args.association or "nn",
         capacity=args.capacity,
         fit_steering_bias=args.fit_steering_bias,
+        fit_noise=args.fit_noise,
+        config=args.log_config,
         solver=args.solver,
         max_steps=args.max_steps,
     )
@@ -539,6 +543,23 @@ def cmd_bench(args) -> int:
                 f"{cap:>8} {r['state_dim']:>5} {runs:>5} {r['compile_seconds']:>9.2f} "
                 f"{r['run_epochs_per_second']:>13,.0f} {peak:>11} {r['roofline_fraction']:>8.0%}"
             )
+    dyn = None
+    if args.dynamax:
+        dyn = bench.dynamax_rates(scenario, args.runs)
+        print(
+            "EKF-SLAM vs dynamax extended_kalman_filter (known association, whole map in the state):"
+        )
+        print(
+            f"{'runs':>6} {'epochs':>6} {'jaxslam':>11} {'dynamax':>11} {'x':>6} "
+            f"{'same size':>11} {'x':>6}"
+        )
+        for r in dyn:
+            same = r.get("dynamax_same_size_run_epochs_per_second")
+            print(
+                f"{r['runs']:>6} {r['epochs']:>6} {r['jaxslam_run_epochs_per_second']:>11,.0f} "
+                f"{r['dynamax_run_epochs_per_second']:>11,.0f} {r['ratio_dynamax']:>6.1f} "
+                + (f"{same:>11,.0f} {r['ratio_dynamax_same_size']:>6.1f}" if same else "")
+            )
     out = {
         "jaxslam_version": __version__,
         "device": {"platform": device.platform, "kind": device.device_kind},
@@ -547,6 +568,7 @@ def cmd_bench(args) -> int:
         "scenario": scenario.config,
         "montecarlo": mc,
         "capacity_scaling": rows,
+        "dynamax": dyn,
     }
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "bench.json"), out)
@@ -581,6 +603,7 @@ def cmd_replay(args) -> int:
         seed=args.seed,
         plots=not args.no_plots,
         config=args.config,
+        seconds=args.seconds,
     )
     keys = ("seconds", "realtime_factor", "landmarks", "nis_mean", "ate_vs_groundtruth", "result")
     print(", ".join(f"{k} {s.get(k)}" for k in keys), f"-> {args.out}/")
@@ -641,6 +664,15 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("log", nargs="?", help="a log folder to tune on (default: simulate)")
     tu.add_argument("--seconds", type=float, help="LOG: fit on the first SECONDS of the log")
     tu.add_argument("--capacity", type=int, help="LOG: landmark slots (default: the log's)")
+    tu.add_argument(
+        "--fit-noise",
+        default="all",
+        choices=["all", "control", "observation"],
+        help="LOG: which sigmas to fit (the others are held at the log's values)",
+    )
+    tu.add_argument(
+        "--log-config", help="LOG: start from this log.json instead of the log's (continue a fit)"
+    )
     _scenario_args(tu)
     tu.add_argument("--runs", type=int, default=50)
     tu.add_argument("--seed", type=int, default=0)
@@ -673,6 +705,12 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--capacity-runs", type=int, nargs="+", default=[1, 100])
     be.add_argument("--epochs", type=int, default=50, help="epochs of the capacity study")
     be.add_argument("--float32", action="store_true", help="compute in float32")
+    be.add_argument(
+        "--dynamax",
+        action="store_true",
+        help="also time dynamax's extended_kalman_filter on the same runs (pip install "
+        "'jaxslam[bench]')",
+    )
     be.add_argument("--out", default="bench_out")
     be.set_defaults(func=cmd_bench)
 
@@ -695,6 +733,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--max-steps", type=int, help="control steps per scan (default: the log's)")
     rp.add_argument("--min-range", type=float, help="use only observations at least this far")
     rp.add_argument("--max-range", type=float, help="use only observations at most this far")
+    rp.add_argument("--seconds", type=float, help="replay only the first SECONDS of the log")
     rp.add_argument("--config", metavar="JSON", help="a log.json replacing the log's own")
     rp.add_argument("--no-plots", action="store_true", help="skip map.png and nis.png")
     rp.add_argument("--out", default="replay_out")
