@@ -420,11 +420,13 @@ def replay_job(
     seed: int = 0,
     plots: bool = True,
     config: str | os.PathLike | None = None,
+    seconds: float | None = None,
 ) -> dict[str, Any]:
     """Replay a log folder with a SLAM filter and write the results (see the module docs).
 
     Arguments as `replay`; `plots=False` skips ``map.png`` and ``nis.png``; `config`: a
-    ``log.json`` to use instead of the log's own (e.g. the one `tune_log` writes). Returns the
+    ``log.json`` to use instead of the log's own (e.g. the one `tune_log` writes); `seconds`:
+    replay only the first `seconds` of the log (`Log.head`). Returns the
     summary (also written as ``summary.json``); ``summary["result"]`` is empty on success, else
     the failure (e.g. capacity exceeded), in which case the estimates are still written.
     """
@@ -435,6 +437,8 @@ def replay_job(
     log = read_log(log_dir)
     if config is not None:
         log = dataclasses.replace(log, config=read_log_config(config))
+    if seconds is not None:
+        log = log.head(seconds)
     res = replay(
         log,
         filter=filter,
@@ -547,6 +551,8 @@ def tune_log(
     association: str = "nn",
     capacity: int | None = None,
     fit_steering_bias: bool = False,
+    fit_noise: str = "all",
+    config: str | os.PathLike | None = None,
     solver: str = "bfgs",
     max_steps: int = 30,
     progress=None,
@@ -560,6 +566,10 @@ def tune_log(
     nearest-neighbour association the set of accepted observations depends on the noise, so the
     likelihood is not that of fixed data and favours larger noise somewhat (see
     `jaxslam.tuning.innovation_nll`); with ids in the log use ``association="known"``.
+
+    `fit_noise`: which sigmas are fitted, ``"all"``, ``"control"`` or ``"observation"`` (the
+    others are held at the log's values). `config`: start from this ``log.json`` instead of the
+    log's own (e.g. to continue an earlier fit).
 
     Writes, atomically, ``out_dir/log.json`` (the log's ``log.json`` with the fitted noise,
     and the steering bias in ``meta.fitted_steering_bias`` if fitted: replay with it by
@@ -584,8 +594,16 @@ def tune_log(
         raise ValueError(f"tune_log: association must be 'known' or 'nn', got {association!r}")
     if seconds is not None and not seconds > 0:
         raise ValueError(f"tune_log: seconds must be > 0, got {seconds}")
+    groups = {"all": (True, True), "control": (True, False), "observation": (False, True)}
+    if fit_noise not in groups:
+        raise ValueError(f"tune_log: fit_noise must be one of {sorted(groups)}, got {fit_noise!r}")
+    from .data import read_log, read_log_config
+
+    log = read_log(log_dir)
+    if config is not None:
+        log = dataclasses.replace(log, config=read_log_config(config))
     log, filt, params, ep, _, pose0, cov0, st = _setup(
-        log_dir, association=association, capacity=capacity
+        log, association=association, capacity=capacity
     )
     t = np.asarray(ep.t)
     K = len(t) if seconds is None else int(np.searchsorted(t, t[0] + seconds, side="right"))
@@ -593,7 +611,8 @@ def tune_log(
         raise ValueError(f"tune_log: the first {seconds} s of the log hold fewer than 2 scans")
     meas = jax.tree.map(lambda a: a[:K], ep.measurements)
     init = ModelParams.from_filter(filt, params)
-    spec = tune_spec(init, steering_bias=fit_steering_bias)
+    fit_c, fit_o = groups[fit_noise]
+    spec = tune_spec(init, control_noise=fit_c, obs_noise=fit_o, steering_bias=fit_steering_bias)
     res = fit(
         filt,
         init,
@@ -637,6 +656,7 @@ def tune_log(
         "command": "tune",
         "log": os.path.abspath(os.fspath(log_dir)),
         "association": association,
+        "fit_noise": fit_noise,
         "capacity": st["capacity"],
         "epochs": K,
         "log_seconds": float(t[K - 1] - t[0]),

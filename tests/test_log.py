@@ -456,3 +456,41 @@ def test_replay_reports_capacity_overflow_with_its_message(log_dir, tmp_path):
         )
         == 1
     )
+
+
+def test_replay_of_the_first_seconds_is_the_prefix_of_the_whole_replay(sim_run, tmp_path):
+    """`replay --seconds T` (`Log.head`): the filter is causal, so the replayed prefix equals
+    the first part of the whole replay, and no scan after T is used."""
+    _, _, d = sim_run
+    full = replay.replay_job(d, tmp_path / "full", plots=False)
+    rc = main(["replay", str(d), "--seconds", "30", "--no-plots", "--out", str(tmp_path / "h")])
+    assert rc == 0
+    head = json.loads((tmp_path / "h" / "summary.json").read_text())
+    a = np.loadtxt(tmp_path / "full" / "trajectory.tum")
+    b = np.loadtxt(tmp_path / "h" / "trajectory.tum")
+    assert 0 < len(b) < len(a) and b[-1, 0] - a[0, 0] <= 30
+    np.testing.assert_allclose(b, a[: len(b)], rtol=0, atol=1e-9)
+    assert head["log_seconds"] <= 30 < full["log_seconds"]
+    log = read_log(d)
+    with pytest.raises(ValueError, match="seconds must be > 0"):
+        log.head(0)
+
+
+def test_tune_on_a_log_can_hold_a_group_of_sigmas(sim_run, tmp_path):
+    """`jaxslam tune LOG --fit-noise control`: only the control sigmas move; the observation
+    sigmas are written back as given. `--log-config` starts from another log.json."""
+    _, _, d = sim_run
+    cfg = read_log(d).config
+    start = tmp_path / "start.json"
+    half_obs = tuple(0.5 * np.asarray(cfg.obs_std))
+    js.io.write_json(start, cfg.replace(obs_std=half_obs).to_dict())
+    out = tmp_path / "t"
+    argv = ["tune", str(d), "--seconds", "20", "--association", "known", "--max-steps", "5"]
+    rc = main(argv + ["--fit-noise", "control", "--log-config", str(start), "--out", str(out)])
+    assert rc in (0, 1)
+    fitted = read_log_config(out / "log.json")
+    np.testing.assert_allclose(fitted.obs_std, half_obs, rtol=1e-12)
+    assert not np.allclose(fitted.control_std, cfg.control_std, rtol=1e-6)
+    assert json.loads((out / "tune.json").read_text())["fit_noise"] == "control"
+    with pytest.raises(SystemExit, match="need a LOG"):
+        main(["tune", "--fit-noise", "control"])

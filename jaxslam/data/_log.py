@@ -532,6 +532,28 @@ class Log:
         """`log_epochs` of this log."""
         return log_epochs(self, **kwargs)
 
+    def head(self, seconds: float) -> Log:
+        """The first `seconds` of the log (from its start, see `duration`): controls, scans
+        and ground truth up to that time; the map (`landmarks`) is kept."""
+        if not seconds > 0:
+            raise ValueError(f"Log.head: seconds must be > 0, got {seconds}")
+        end = _start_time(self) + float(seconds)
+        if not np.any(self.obs_t <= end):
+            raise ValueError(f"Log.head: no scan in the first {seconds} s of the log")
+        c, o = self.control_t <= end, self.obs_t <= end
+        g = None if self.groundtruth_t is None else self.groundtruth_t <= end
+        return dataclasses.replace(
+            self,
+            control_t=self.control_t[c],
+            controls=self.controls[c],
+            obs_t=self.obs_t[o],
+            obs=self.obs[o],
+            obs_ids=None if self.obs_ids is None else self.obs_ids[o],
+            groundtruth_t=None if g is None else self.groundtruth_t[g],
+            groundtruth=None if g is None else self.groundtruth[g],
+            obs_extra={k: np.asarray(v)[o] for k, v in self.obs_extra.items()},
+        )
+
 
 def _where(log: Log, name: str) -> str:
     return os.path.join(log.folder, name) if log.folder else name
