@@ -159,8 +159,8 @@ def unicycle(xv, u, dt):
 def unicycle_jacobians(xv, u, dt):
     """Analytic Jacobians of :func:`unicycle` at ``(xv, u)`` (single pose)::
 
-        Fx = [[1, 0, -v dt sin phi], [0, 1, v dt cos phi], [0, 0, 1]]
-        Fu = [[dt cos phi, 0], [dt sin phi, 0], [0, dt]]
+    Fx = [[1, 0, -v dt sin phi], [0, 1, v dt cos phi], [0, 0, 1]]
+    Fu = [[dt cos phi, 0], [dt sin phi, 0], [0, dt]]
     """
     phi = float(xv[2])
     v = float(u[0])
@@ -229,8 +229,8 @@ def inverse_range_bearing(xv, z):
 def inverse_range_bearing_jacobians(xv, z):
     """Jacobians of :func:`inverse_range_bearing` w.r.t. the pose and the observation (§2)::
 
-        Gv = [[1, 0, -r sin(phi+b)], [0, 1, r cos(phi+b)]]              (..., 2, 3)
-        Gz = [[cos(phi+b), -r sin(phi+b)], [sin(phi+b), r cos(phi+b)]]   (..., 2, 2)
+    Gv = [[1, 0, -r sin(phi+b)], [0, 1, r cos(phi+b)]]              (..., 2, 3)
+    Gz = [[cos(phi+b), -r sin(phi+b)], [sin(phi+b), r cos(phi+b)]]   (..., 2, 2)
     """
     xv = np.asarray(xv, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
@@ -868,9 +868,7 @@ def run_fastslam1(
             for j, (ident, zj) in enumerate(new.items()):
                 table[ident] = n_old + j
                 for i in range(Np):
-                    means[i, n_old + j], covs[i, n_old + j] = fastslam_new_landmark(
-                        poses[i], zj, R
-                    )
+                    means[i, n_old + j], covs[i, n_old + j] = fastslam_new_landmark(poses[i], zj, R)
 
     return {
         "pose": pose_out,

@@ -1,6 +1,6 @@
 """The hand-written kernels against the plain formulas they replace: unrolled small Cholesky
-factors and triangular solves against LAPACK, and the custom reverse-mode rules of the EKF's
-covariance downdate and augmentation scatters against JAX's own autodiff of the plain code."""
+factors and triangular solves against LAPACK, and the EKF's covariance downdate (custom JVP)
+and augmentation scatters (unique indices) against JAX's autodiff of the plain code."""
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +74,10 @@ def test_downdate_vjp_matches_autodiff():
     np.testing.assert_array_equal(out, out.T)  # exactly symmetric
     for a, b in zip(vjp(G), ref_vjp(G)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    dP, dW = jnp.asarray(_spd(rng, 9)), jnp.asarray(rng.normal(size=(9, 4)))  # forward mode too
+    _, t = jax.jvp(_outer_downdate, (P, W), (dP, dW))
+    _, t_ref = jax.jvp(plain, (P, W), (dP, dW))
+    np.testing.assert_allclose(t, t_ref, rtol=1e-12, atol=1e-12)
 
 
 def test_set_rows_and_columns_vjp_matches_autodiff():

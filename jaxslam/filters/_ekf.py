@@ -42,28 +42,24 @@ def _matmul3(a, b):
     return out
 
 
-@jax.custom_vjp
+@jax.custom_jvp
 def _outer_downdate(P, W):
     """``P - W W^T`` as a sum of outer products: one fused pass, exactly symmetric (the products
     ``w_i w_j`` and ``w_j w_i`` are the same number).
 
-    Reverse mode: ``dW = -(G + G^T) W`` for the cotangent ``G``, one pass to form ``G + G^T``
-    and one matrix product (autodiff of the sum would read ``G`` twice per column of ``W``).
+    Its derivative is given as ``dP - (dW W^T + W dW^T)``, two matrix products, forward and
+    (transposed by JAX) in reverse mode: autodiff of the sum would read the cotangent twice
+    per column of ``W``.
     """
     for c in range(W.shape[1]):
         P = P - W[:, c, None] * W[None, :, c]
     return P
 
 
-def _outer_downdate_fwd(P, W):
-    return _outer_downdate(P, W), W
-
-
-def _outer_downdate_bwd(W, g):
-    return g, -((g + g.T) @ W)
-
-
-_outer_downdate.defvjp(_outer_downdate_fwd, _outer_downdate_bwd)
+@_outer_downdate.defjvp
+def _outer_downdate_jvp(primals, tangents):
+    (P, W), (dP, dW) = primals, tangents
+    return _outer_downdate(P, W), dP - (dW @ W.T + W @ dW.T)
 
 
 def _downdate(P, W, upd):
@@ -85,28 +81,15 @@ def _downdate(P, W, upd):
     return P
 
 
-@jax.custom_vjp
 def _set_rows_and_columns(P, idx, rows):
-    """``P`` with rows ``idx`` set to `rows` ``(r, n)`` and columns ``idx`` to ``rows^T``
-    (indices ``>= n`` are dropped; the indices are distinct). The same as two scatter-sets, but
-    reverse mode keeps only `idx`: JAX's generic scatter-set gradient stores a mask the size of
-    ``P`` for every call, i.e. ``O(n^2)`` per epoch of a differentiated run."""
-    return P.at[idx, :].set(rows, mode="drop").at[:, idx].set(rows.T, mode="drop")
+    """``P`` with rows ``idx`` set to `rows` ``(r, n)`` and columns ``idx`` to ``rows^T``.
 
-
-def _set_rows_and_columns_fwd(P, idx, rows):
-    return _set_rows_and_columns(P, idx, rows), idx
-
-
-def _set_rows_and_columns_bwd(idx, g):
-    g_rows_t = g.at[:, idx].get(mode="fill", fill_value=0.0)  # (n, r): from the column set
-    g = g.at[:, idx].set(0.0, mode="drop")
-    g_rows = g.at[idx, :].get(mode="fill", fill_value=0.0)  # (r, n): from the row set
-    g = g.at[idx, :].set(0.0, mode="drop")
-    return g, None, g_rows + g_rows_t.T
-
-
-_set_rows_and_columns.defvjp(_set_rows_and_columns_fwd, _set_rows_and_columns_bwd)
+    The indices must be distinct (those ``>= n`` are dropped). Declaring them unique gives the
+    scatters the plain linear derivative, whose reverse mode keeps only `idx`: JAX's rule for
+    possibly repeated indices stores a mask the size of ``P`` per call, i.e. ``O(n^2)`` per
+    epoch of a differentiated run."""
+    P = P.at[idx, :].set(rows, mode="drop", unique_indices=True)
+    return P.at[:, idx].set(rows.T, mode="drop", unique_indices=True)
 
 
 class Linearization(eqx.Module):
@@ -714,7 +697,9 @@ class EKFSLAM(AbstractFilter):
         GzRGz = jnp.einsum("mab,bc,mdc->mad", Gz, R, Gz)
         D = D + jnp.einsum("mad,ml->mald", GzRGz, jnp.eye(M, dtype=D.dtype))
         D = symmetrize(D.reshape(2 * M, 2 * M))
-        idx = (3 + 2 * slot[:, None] + jnp.arange(2)).reshape(-1)  # >= n where not added
+        # Distinct indices, >= n (dropped) for observations not added.
+        base = jnp.where(do, 3 + 2 * slot, n + 2 * jnp.arange(M))
+        idx = (base[:, None] + jnp.arange(2)).reshape(-1)
         rows = rows.at[:, idx].add(D, mode="drop")
         cov = _set_rows_and_columns(cov, idx, rows)
         mean = mean.at[idx].set(m_new.reshape(-1), mode="drop")
