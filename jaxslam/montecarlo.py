@@ -200,6 +200,26 @@ def _chunk_fn(filt_static, scn_static, sim_noise, dyn, keys):
     return m, jax.tree.map(lambda a: a[0], ex)
 
 
+# Compiled chunk functions of this process, keyed by their lowered program (which holds every
+# static choice and constant, so equal text is the same computation), most recent last.
+_COMPILED: dict[str, Any] = {}
+_COMPILED_MAX = 8
+
+
+def _compile(lowered):
+    """``lowered.compile()``, reusing the executable of an identical program compiled earlier
+    in this process (a repeated study costs its lowering, not XLA's compilation)."""
+    key = hashlib.sha256(lowered.as_text().encode()).hexdigest()
+    if key in _COMPILED:
+        _COMPILED[key] = _COMPILED.pop(key)  # most recently used
+        return _COMPILED[key]
+    compiled = lowered.compile()
+    _COMPILED[key] = compiled
+    while len(_COMPILED) > _COMPILED_MAX:
+        del _COMPILED[next(iter(_COMPILED))]
+    return compiled
+
+
 def default_chunk_size(filt: AbstractFilter, params: NoiseParams, scenario: Scenario, budget=2**31):
     """Runs per compiled chunk so that one chunk's working set stays near `budget` bytes."""
     shapes = jax.eval_shape(
@@ -298,7 +318,7 @@ def montecarlo(
     compiled = None
     if todo:
         t0 = time.perf_counter()
-        compiled = fn.lower(dyn, keys[:chunk_size]).compile()
+        compiled = _compile(fn.lower(dyn, keys[:chunk_size]))
         compile_seconds = time.perf_counter() - t0
 
     acc = _Accumulator(runs, scenario.num_epochs)

@@ -196,3 +196,37 @@ def test_killed_study_resumes_to_the_same_result(tmp_path):
         out,
     )
     assert r.returncode == 2 and "different study" in r.stderr
+
+
+def test_a_repeated_study_reuses_its_compiled_program(tmp_path):
+    """`js.montecarlo` keeps the executables of this process keyed by the lowered program: the
+    same study again (or with other filter noise or keys, which are arguments) reuses one; a
+    change that alters the program (the simulator's noise is a constant of it) compiles anew.
+    Results are what a fresh compilation gives."""
+    import importlib
+
+    import equinox as eqx
+
+    mc = importlib.import_module("jaxslam.montecarlo")  # the module, not the function
+
+    _, scn = small_config(tmp_path)
+    f = js.EKFSLAM.from_scenario(scn, association="known")
+    noise = scn.noise()
+
+    def run(params=noise, sim_noise=None, seed=0):
+        return js.montecarlo(f, params, scn, runs=4, key=jr.key(seed), sim_noise=sim_noise)
+
+    a = run()
+    held = set(mc._COMPILED)
+    b = run()
+    other = eqx.tree_at(lambda n: n.log_obs_std, noise, noise.log_obs_std + 0.3)
+    c = run(params=other, seed=1)
+    assert set(mc._COMPILED) == held  # no new executable
+    np.testing.assert_array_equal(a.anees_pose, b.anees_pose)
+    mc._COMPILED.clear()
+    c_fresh = run(params=other, seed=1)
+    np.testing.assert_array_equal(c.anees_pose, c_fresh.anees_pose)
+    assert not np.array_equal(c.anees_pose, a.anees_pose)
+    d = run(sim_noise=other)
+    assert len(mc._COMPILED) == 2  # the simulator's noise changed the program
+    assert not np.array_equal(d.anees_pose, a.anees_pose)
