@@ -38,13 +38,6 @@ def safe_atan2(y: Array, x: Array) -> Array:
     return jnp.where(is_zero, 0.0, jnp.arctan2(y, xs))
 
 
-def chol_solve_lower(L: Array, b: Array) -> Array:
-    """Solve L y = b for lower-triangular L (b may be a vector or a matrix)."""
-    import jax.scipy.linalg as jsl
-
-    return jsl.solve_triangular(L, b, lower=True)
-
-
 def default_float():
     """The floating dtype JAX uses by default (float64 when x64 is enabled)."""
     return jnp.zeros(()).dtype
