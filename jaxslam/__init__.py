@@ -20,6 +20,7 @@ from ._misc import wrap_angle as wrap_angle
 from ._solution import RESULTS as RESULTS
 from .filters import (
     EKFSLAM as EKFSLAM,
+    RUN_AXIS as RUN_AXIS,
     AbstractFilter as AbstractFilter,
     EKFInfo as EKFInfo,
     EKFState as EKFState,

@@ -68,11 +68,17 @@ def pass_bandwidth(shape, passes: int = 20, dtype=None) -> float:
 
 
 def montecarlo_rates(
-    scenario: Scenario, runs: list[int], *, association: str = "nn", seed: int = 0
+    scenario: Scenario,
+    runs: list[int],
+    *,
+    association: str = "nn",
+    seed: int = 0,
+    blocks: int | tuple[int, ...] = 0,
 ) -> list[dict[str, Any]]:
     """Run-epochs per second of the main job (`jaxslam.montecarlo`: simulation, EKF-SLAM and
-    metrics) at each number of runs, with its first-call compile time."""
-    filt = EKFSLAM.from_scenario(scenario, association=association)
+    metrics) at each number of runs, with its first-call compile time; `blocks`: the EKF's
+    leading blocks (`EKFSLAM`)."""
+    filt = EKFSLAM.from_scenario(scenario, association=association, blocks=blocks)
     out = []
     for r in runs:
         res = montecarlo(filt, scenario.noise(), scenario, runs=r, key=jr.key(seed))
@@ -81,6 +87,7 @@ def montecarlo_rates(
                 "runs": r,
                 "epochs": scenario.num_epochs,
                 "capacity": filt.capacity,
+                "blocks": list(filt.blocks),
                 "compile_seconds": res.compile_seconds,
                 "run_seconds": res.run_seconds,
                 "run_epochs_per_second": r * scenario.num_epochs / res.run_seconds,

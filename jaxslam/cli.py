@@ -63,6 +63,26 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
         "--inflate-noise", action="store_true", help="filter noise 2Q, 8R (the reference option)"
     )
     g.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
+    g.add_argument(
+        "--blocks",
+        type=_blocks_arg,
+        default=0,
+        metavar="K|B1,B2,...",
+        help="EKFs: grow the state through K evenly spaced leading blocks of slots (or these "
+        "sizes): faster where most slots are empty, K more copies of the epoch to compile "
+        "(default 0: the whole state throughout)",
+    )
+
+
+def _blocks_arg(text: str):
+    if text == "auto":
+        return text
+    try:
+        return int(text) if "," not in text else tuple(int(b) for b in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of blocks or comma-separated block sizes, got {text!r}"
+        ) from None
 
 
 def _build_scenario(args):
@@ -107,8 +127,11 @@ def _build_filter(args, scenario):
             association=args.association,
             update_mode=args.update,
             heading_sensor=args.heading_sensor,
+            blocks=getattr(args, "blocks", 0),
             **kw,
         )
+    if getattr(args, "blocks", 0):
+        raise SystemExit("jaxslam: error: --blocks is only implemented for the EKFs")
     if args.heading_sensor:
         raise SystemExit("jaxslam: error: --heading-sensor is only implemented for the EKFs")
     return FastSLAM.from_scenario(
@@ -520,13 +543,17 @@ def cmd_bench(args) -> int:
         f"jaxslam {__version__} on {device.platform} ({device.device_kind}), "
         f"{os.cpu_count()} CPU cores, {'float32' if args.float32 else 'float64'}"
     )
-    mc = bench.montecarlo_rates(scenario, args.runs)
+    mc = []
+    for b in args.blocks:
+        mc += bench.montecarlo_rates(scenario, args.runs, blocks=b)
     print(f"Monte Carlo main job ({scenario.num_epochs} epochs, NN association):")
-    print(f"{'runs':>6} {'compile s':>10} {'run s':>8} {'run-epochs/s':>13}")
+    print(f"{'runs':>6} {'blocks':>6} {'compile s':>10} {'run s':>8} {'run-epochs/s':>13} {'x':>6}")
+    base = {r["runs"]: r["run_epochs_per_second"] for r in mc if not r["blocks"]}
     for r in mc:
+        x = r["run_epochs_per_second"] / base[r["runs"]] if r["runs"] in base else float("nan")
         print(
-            f"{r['runs']:>6} {r['compile_seconds']:>10.2f} {r['run_seconds']:>8.2f} "
-            f"{r['run_epochs_per_second']:>13,.0f}"
+            f"{r['runs']:>6} {len(r['blocks']):>6} {r['compile_seconds']:>10.2f} "
+            f"{r['run_seconds']:>8.2f} {r['run_epochs_per_second']:>13,.0f} {x:>6.2f}"
         )
     rows = []
     print(f"Capacity scaling ({args.epochs} epochs, vmapped run_filter):")
@@ -604,6 +631,7 @@ def cmd_replay(args) -> int:
         plots=not args.no_plots,
         config=args.config,
         seconds=args.seconds,
+        blocks=args.blocks,
     )
     keys = ("seconds", "realtime_factor", "landmarks", "nis_mean", "ate_vs_groundtruth", "result")
     print(", ".join(f"{k} {s.get(k)}" for k in keys), f"-> {args.out}/")
@@ -701,6 +729,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _scenario_args(be)
     be.add_argument("--runs", type=int, nargs="+", default=[1, 10, 100, 1000])
+    be.add_argument(
+        "--blocks",
+        type=int,
+        nargs="+",
+        default=[0, 3],
+        help="main job with each number of EKF leading blocks (default 0 3, side by side)",
+    )
     be.add_argument("--capacity", type=int, nargs="+", default=[35, 100, 300, 1000])
     be.add_argument("--capacity-runs", type=int, nargs="+", default=[1, 100])
     be.add_argument("--epochs", type=int, default=50, help="epochs of the capacity study")
@@ -734,6 +769,15 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--min-range", type=float, help="use only observations at least this far")
     rp.add_argument("--max-range", type=float, help="use only observations at most this far")
     rp.add_argument("--seconds", type=float, help="replay only the first SECONDS of the log")
+    rp.add_argument(
+        "--blocks",
+        type=_blocks_arg,
+        default="auto",
+        metavar="auto|K|B1,B2,...",
+        help="EKF: grow the state through K evenly spaced leading blocks of slots (or these "
+        "sizes) as landmarks are mapped (default auto: one per 64 slots of capacity, at most "
+        "7; 0: the whole state throughout)",
+    )
     rp.add_argument("--config", metavar="JSON", help="a log.json replacing the log's own")
     rp.add_argument("--no-plots", action="store_true", help="skip map.png and nis.png")
     rp.add_argument("--out", default="replay_out")

@@ -20,7 +20,7 @@ from jaxtyping import PRNGKeyArray
 from . import metrics
 from ._io import write_json, write_npz
 from ._solution import RESULTS, result_name
-from .filters import DISCARDED, INVALID, AbstractFilter, SaveAt, run_filter
+from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import NoiseParams
 from .sim import Scenario, simulate
 
@@ -196,7 +196,7 @@ def _chunk_fn(filt_static, scn_static, sim_noise, dyn, keys):
         }
         return m, example
 
-    m, ex = jax.vmap(one)(keys)
+    m, ex = jax.vmap(one, axis_name=RUN_AXIS)(keys)
     return m, jax.tree.map(lambda a: a[0], ex)
 
 

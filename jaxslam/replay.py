@@ -82,6 +82,7 @@ def replay(
     noise=None,
     num_particles: int = 100,
     seed: int = 0,
+    blocks: int | tuple[int, ...] | str = "auto",
 ) -> ReplayResult:
     """Run a SLAM filter over a log (`jaxslam.data.Log` or a log folder).
 
@@ -103,6 +104,11 @@ def replay(
       ``filter`` section, else all).
     - `noise`: `NoiseParams` overriding the log's noise.
     - `num_particles`, `seed`: FastSLAM only.
+    - `blocks`: EKF only: the leading blocks of slots the state grows through (`EKFSLAM`'s
+      `blocks`): a long log is replayed on the slots it has mapped so far, at the price of one
+      more copy of the epoch in the compiled program per block. ``"auto"`` (default, see
+      `EKFSLAM`; Victoria Park, capacity 500: 7 blocks, 3.2x faster, compile 6 -> ~40 s);
+      ``0``: the whole state throughout.
     """
     import jax
 
@@ -123,6 +129,7 @@ def replay(
         noise=noise,
         num_particles=num_particles,
         seed=seed,
+        blocks=blocks,
     )
     meas, cfg, dtype = ep.measurements, log.config, ep.measurements.controls.dtype
     capacity, ga, gn, max_steps = st["capacity"], st["gate_accept"], st["gate_new"], st["max_steps"]
@@ -163,6 +170,8 @@ def replay(
     }
     if filter == "fastslam2":
         settings.update(num_particles=num_particles, seed=seed)
+    else:
+        settings.update(blocks=list(filt.blocks))
     return ReplayResult(
         t=np.asarray(ep.t),
         pose=np.asarray(trace.pose),
@@ -197,6 +206,7 @@ def _setup(
     noise=None,
     num_particles=100,
     seed=0,
+    blocks=(),
 ):
     """The log, filter, noise, epochs, key, initial pose and covariance and the resolved
     settings of a replay (shared by `replay` and `tune_log`)."""
@@ -233,7 +243,7 @@ def _setup(
     params = cfg.noise() if noise is None else noise
     kw = dict(association=association, gate_accept=ga, gate_new=gn)
     if filter == "ekf":
-        filt = F.EKFSLAM(motion, sensor, capacity, update_mode=update, **kw)
+        filt = F.EKFSLAM(motion, sensor, capacity, update_mode=update, blocks=blocks, **kw)
         key = None
     else:
         filt = F.FastSLAM(motion, sensor, capacity, num_particles=num_particles, version=2, **kw)
@@ -421,6 +431,7 @@ def replay_job(
     plots: bool = True,
     config: str | os.PathLike | None = None,
     seconds: float | None = None,
+    blocks: int | tuple[int, ...] | str = "auto",
 ) -> dict[str, Any]:
     """Replay a log folder with a SLAM filter and write the results (see the module docs).
 
@@ -452,6 +463,7 @@ def replay_job(
         max_range=max_range,
         num_particles=num_particles,
         seed=seed,
+        blocks=blocks,
     )
     ga = res.settings["gate_accept"]
     nis = nis_statistics(res, ga)

@@ -62,11 +62,11 @@ def test_not_positive_definite_is_nan_like_lapack():
 def test_downdate_vjp_matches_autodiff():
     rng = np.random.default_rng(1)
     P = jnp.asarray(_spd(rng, 9))
-    W = jnp.asarray(rng.normal(size=(9, 4)))
+    W = jnp.asarray(rng.normal(size=(4, 9)))  # the gain's rows
     G = jnp.asarray(rng.normal(size=(9, 9)))  # a non-symmetric cotangent
 
     def plain(P, W):
-        return P - W @ W.T
+        return P - W.T @ W
 
     out, vjp = jax.vjp(_outer_downdate, P, W)
     ref_out, ref_vjp = jax.vjp(plain, P, W)
@@ -74,7 +74,7 @@ def test_downdate_vjp_matches_autodiff():
     np.testing.assert_array_equal(out, out.T)  # exactly symmetric
     for a, b in zip(vjp(G), ref_vjp(G)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
-    dP, dW = jnp.asarray(_spd(rng, 9)), jnp.asarray(rng.normal(size=(9, 4)))  # forward mode too
+    dP, dW = jnp.asarray(_spd(rng, 9)), jnp.asarray(rng.normal(size=(4, 9)))  # forward mode too
     _, t = jax.jvp(_outer_downdate, (P, W), (dP, dW))
     _, t_ref = jax.jvp(plain, (P, W), (dP, dW))
     np.testing.assert_allclose(t, t_ref, rtol=1e-12, atol=1e-12)

@@ -10,7 +10,7 @@ from ._association import (
     individual_compatibility as individual_compatibility,
     nearest_neighbour as nearest_neighbour,
 )
-from ._base import AbstractFilter as AbstractFilter
+from ._base import RUN_AXIS as RUN_AXIS, AbstractFilter as AbstractFilter
 from ._driver import SaveAt as SaveAt, Trace as Trace, run_filter as run_filter
 from ._ekf import (
     EKFSLAM as EKFSLAM,

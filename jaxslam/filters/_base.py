@@ -11,6 +11,10 @@ from .._solution import RESULTS
 from ..models import NoiseParams
 from ..sim import Measurements
 
+RUN_AXIS = "runs"
+"""The axis name of independent runs under ``vmap`` (``jax.vmap(..., axis_name=RUN_AXIS)``):
+filters may take decisions for the whole batch over it, e.g. the `EKFSLAM` leading block."""
+
 
 class AbstractFilter(eqx.Module):
     """A recursive Bayesian SLAM filter (SLAM_REFERENCE §1): a time update and a measurement
@@ -94,6 +98,25 @@ class AbstractFilter(eqx.Module):
     @abc.abstractmethod
     def result(self, state: PyTree) -> RESULTS:
         """The failure code of a (final) state: non-finite values, capacity exceeded, ..."""
+
+    # Leading blocks (optional): filters whose cost grows with their landmark capacity and
+    # whose empty slots are exact zeros may let `run_filter` run on a prefix of the slots.
+    def leading_blocks(self) -> tuple[int, ...]:
+        """Capacities of the smaller leading blocks `run_filter` may grow the state through
+        (ascending, below the capacity); ``()``: none."""
+        return ()
+
+    def restricted(self, slots: int) -> AbstractFilter:
+        """This filter with only the leading `slots` landmark slots."""
+        raise NotImplementedError
+
+    def resize_state(self, state: PyTree, slots: int) -> PyTree:
+        """`state` on the leading `slots` slots (cut, or padded with empty slots)."""
+        raise NotImplementedError
+
+    def slots_needed(self, state: PyTree, meas: Measurements) -> Array:
+        """How many leading slots the next update of `state` with `meas` must see."""
+        raise NotImplementedError
 
     def check_data(self, data: Measurements) -> None:
         """Filter-specific eager checks of a run's `Measurements` (shapes are static), raising

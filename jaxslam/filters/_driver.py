@@ -14,7 +14,7 @@ from jaxtyping import Array, PRNGKeyArray, PyTree
 from .._solution import RESULTS
 from ..models import NoiseParams
 from ..sim import Measurements
-from ._base import AbstractFilter
+from ._base import RUN_AXIS, AbstractFilter
 
 
 class SaveAt(eqx.Module):
@@ -139,23 +139,39 @@ def run_filter(
         keys = jr.split(kr, (K, 2))
     state0 = filt.init(params, pose0, cov0, key=k0)
 
-    def body(state, xs):
+    blocks = filt.leading_blocks()
+    if blocks and checkpoint_every is not None:
+        raise ValueError(
+            f"run_filter: {type(filt).__name__}(blocks={blocks}) runs its phases in "
+            "lax.while_loop, which has no reverse mode; rematerialisation (checkpoint_every) is "
+            "for reverse mode: use blocks=() to differentiate"
+        )
+
+    def body(f, state, xs):
+        """One epoch of the filter `f` (`filt`, or `filt` on a leading block of slots)."""
         meas, ks = xs
         kp, ku = (None, None) if ks is None else (ks[0], ks[1])
-        state = filt.predict(state, params, meas.controls, meas.dt, key=kp)
-        state, info = filt.update(state, params, meas, key=ku)
+        state = f.predict(state, params, meas.controls, meas.dt, key=kp)
+        state, info = f.update(state, params, meas, key=ku)
         out = {}
         if saveat.pose:
-            out["pose"] = filt.pose_estimate(state)
+            out["pose"] = f.pose_estimate(state)
         if saveat.info:
             out["info"] = info
-        if saveat.state:
-            out["state"] = state
-        if saveat.fn is not None:
-            out["extra"] = saveat.fn(filt, state, info)
+        if saveat.state or saveat.fn is not None:  # always at the full capacity
+            full = state if f is filt else filt.resize_state(state, filt.capacity)
+            if saveat.state:
+                out["state"] = full
+            if saveat.fn is not None:
+                out["extra"] = saveat.fn(filt, full, info)
         return state, out
 
-    final, out = _scan(body, state0, (data, keys), K, checkpoint_every)
+    if blocks:
+        final, out = _grow(filt, body, state0, (data, keys), K, blocks)
+    else:
+        final, out = _scan(
+            lambda state, xs: body(filt, state, xs), state0, (data, keys), K, checkpoint_every
+        )
     result = filt.result(final)
     if throw:
         final = result.error_if(final, result != RESULTS.successful)
@@ -188,3 +204,42 @@ def _scan(body, init, xs, length: int, checkpoint_every: int | None):
         carry, out_tail = segment(carry, tail)
         out = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, out_tail)
     return carry, out
+
+
+def _grow(filt, body, state0, xs, length: int, blocks: tuple[int, ...]):
+    """The epochs in phases on growing leading blocks of slots (`AbstractFilter.leading_blocks`):
+    a ``lax.while_loop`` per block, which runs while the next epoch fits the block
+    (`AbstractFilter.slots_needed`; the largest over the batch when the runs axis is named
+    `RUN_AXIS`), then hands the state on, padded, to the next; the last is the full capacity.
+    Per-epoch outputs are written into arrays of length `length`."""
+    at = lambda k: jax.tree.map(lambda a: a[k], xs)  # noqa: E731
+    out_shape = jax.eval_shape(lambda s, x: body(filt, s, x)[1], state0, at(0))
+    out = jax.tree.map(lambda sd: jnp.zeros((length,) + sd.shape, sd.dtype), out_shape)
+    k = jnp.zeros((), jnp.int32)
+    sizes = tuple(blocks) + (filt.capacity,)
+    state = filt.resize_state(state0, sizes[0])
+    for i, B in enumerate(sizes):
+        f = filt.restricted(B)
+        last = i == len(sizes) - 1
+
+        def fits(carry, B=B, last=last):
+            k, state, _ = carry
+            more = k < length
+            if last:
+                return more
+            need = filt.slots_needed(state, at(jnp.minimum(k, length - 1))[0])
+            try:  # one phase for the whole batch when the runs axis is named
+                need = jax.lax.pmax(need, RUN_AXIS)
+            except NameError:
+                pass
+            return more & (need <= B)
+
+        def epoch(carry, f=f):
+            k, state, out = carry
+            state, o = body(f, state, at(k))
+            out = jax.tree.map(lambda a, v: a.at[k].set(v), out, o)
+            return k + 1, state, out
+
+        k, state, out = jax.lax.while_loop(fits, epoch, (k, state, out))
+        state = filt.resize_state(state, sizes[i + 1] if not last else B)
+    return state, out

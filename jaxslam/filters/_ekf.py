@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import operator
+from collections.abc import Sequence
 from typing import Literal
 
 import equinox as eqx
@@ -43,40 +46,47 @@ def _matmul3(a, b):
 
 
 @jax.custom_jvp
-def _outer_downdate(P, W):
-    """``P - W W^T`` as a sum of outer products: one fused pass, exactly symmetric (the products
-    ``w_i w_j`` and ``w_j w_i`` are the same number).
+def _outer_downdate(P, Wt):
+    """``P - Wt^T Wt`` for ``Wt`` ``(r, n)`` as a sum of outer products of its rows: one fused
+    pass, exactly symmetric (the products ``w_i w_j`` and ``w_j w_i`` are the same number).
+    The rows are contiguous, so the pass vectorises along them (with the gain as columns
+    ``(n, r)`` it is ~2x slower on one CPU core).
 
-    Its derivative is given as ``dP - (dW W^T + W dW^T)``, two matrix products, forward and
-    (transposed by JAX) in reverse mode: autodiff of the sum would read the cotangent twice
-    per column of ``W``.
+    Its derivative is given as ``dP - (dWt^T Wt + Wt^T dWt)``, two matrix products, forward
+    and (transposed by JAX) in reverse mode: autodiff of the sum would read the cotangent
+    twice per row of ``Wt``.
     """
-    for c in range(W.shape[1]):
-        P = P - W[:, c, None] * W[None, :, c]
+    for c in range(Wt.shape[0]):
+        P = P - Wt[c][:, None] * Wt[c][None, :]
     return P
 
 
 @_outer_downdate.defjvp
 def _outer_downdate_jvp(primals, tangents):
-    (P, W), (dP, dW) = primals, tangents
-    return _outer_downdate(P, W), dP - (dW @ W.T + W @ dW.T)
+    (P, Wt), (dP, dWt) = primals, tangents
+    return _outer_downdate(P, Wt), dP - (dWt.T @ Wt + Wt.T @ dWt)
 
 
-def _downdate(P, W, upd):
-    """``P - W W^T`` for the whitened gain ``W`` ``(n, 2k)`` of ``k`` observation slots, of
-    which those with ``upd == False`` have zero columns. Up to `_DOWNDATE_BLOCK` slots it is
-    one pass; above, the updated slots are moved to the front and each block of them is applied
-    only if it holds one (``lax.cond``: a long log whose scans hold a few observations in many
-    padded slots pays for the observations it has, not for the padding)."""
+def _downdate(P, Wt, upd):
+    """``P - Wt^T Wt`` for the whitened gain ``Wt = L^-1 H P`` ``(2k, n)`` of ``k`` observation
+    slots, of which those with ``upd == False`` have zero rows. Up to `_DOWNDATE_BLOCK` slots
+    it is one pass; above, the updated slots are moved to the front and each block of them is
+    applied only if it holds one (``lax.cond``: a long log whose scans hold a few observations
+    in many padded slots pays for the observations it has, not for the padding).
+
+    ``Wt`` is materialised first (an optimisation barrier): XLA would otherwise fuse the
+    elementwise (unrolled) triangular solve that makes it into the pass over ``P`` and
+    recompute it for every entry (measured 1.65x slower under ``vmap``)."""
+    Wt = jax.lax.optimization_barrier(Wt)
     k = upd.shape[0]
     if k <= _DOWNDATE_BLOCK:
-        return _outer_downdate(P, W)
+        return _outer_downdate(P, Wt)
     order = jnp.argsort(~upd, stable=True)  # updated slots first
-    cols = (2 * order[:, None] + jnp.arange(2)).reshape(-1)
-    W, upd = W[:, cols], upd[order]
+    rows = (2 * order[:, None] + jnp.arange(2)).reshape(-1)
+    Wt, upd = Wt[rows], upd[order]
     B = _DOWNDATE_BLOCK
     for start in range(0, k, B):
-        Wb = W[:, 2 * start : 2 * min(start + B, k)]
+        Wb = Wt[2 * start : 2 * min(start + B, k)]
         P = jax.lax.cond(jnp.any(upd[start : start + B]), _outer_downdate, lambda P, W: P, P, Wb)
     return P
 
@@ -212,6 +222,19 @@ class EKFSLAM(AbstractFilter):
 
     Predicted observations and innovations always use the current estimate; only the Jacobians
     move.
+
+    **Leading blocks** (`blocks`): an epoch costs ``O(n^2)`` in the state size, but early in a
+    run (and always, where the capacity leaves headroom) most slots are empty, and an empty
+    slot's mean, covariance rows and columns are exactly zero. With ``blocks=(B_1, B_2, ...)``
+    `run_filter` runs the epochs in phases: the state is held on the leading ``B_1`` slots
+    while every active slot and every slot the next epoch's observations could fill lies
+    among them, then grows to ``B_2``, ..., and to the full capacity (each phase a
+    ``lax.while_loop`` over a smaller state; the same arithmetic on the nonzero part of the
+    state, so the result is that of the full filter). Under ``vmap`` the phases are shared by
+    the batch when the runs axis is named `RUN_AXIS` (``jax.vmap(..., axis_name=RUN_AXIS)``,
+    as `jaxslam.montecarlo` does); an unnamed ``vmap`` is correct but slower. Each phase is
+    one more copy of the epoch in the compiled program, and a ``while_loop`` has no reverse
+    mode: use blocks for forward runs (replay, Monte Carlo), not for gradients.
     """
 
     motion: AbstractMotionModel
@@ -227,6 +250,7 @@ class EKFSLAM(AbstractFilter):
     linearization: Literal["standard", "fej", "ideal"] = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
     truth: IdealTruth | None
+    blocks: tuple[int, ...] = eqx.field(static=True)
 
     def __init__(
         self,
@@ -244,6 +268,7 @@ class EKFSLAM(AbstractFilter):
         linearization: Literal["standard", "fej", "ideal"] = "standard",
         iterations: int = 1,
         truth: IdealTruth | None = None,
+        blocks: int | Sequence[int] | Literal["auto"] = (),
     ):
         """**Arguments:**
 
@@ -265,6 +290,11 @@ class EKFSLAM(AbstractFilter):
         - `iterations`: measurement-update iterations (``> 1``: iterated EKF; only with the
           standard linearisation, the others fix their linearisation points).
         - `truth`: an `IdealTruth` (only for ``linearization="ideal"``).
+        - `blocks`: capacities of the smaller leading blocks of slots `run_filter` grows the
+          state through (see above; the full capacity is always the last), or their number
+          ``k`` (evenly spaced: ``ceil(capacity j / (k + 1))``, ``j = 1..k``); ``"auto"``: one
+          per 64 slots, at most 7 (a small state is cheap and does not repay the compile).
+          ``()`` or ``0`` (default): the whole state from the start.
         """
         if int(capacity) != capacity or capacity < 1:
             raise ValueError(f"EKFSLAM: capacity must be a positive integer, got {capacity!r}")
@@ -305,6 +335,7 @@ class EKFSLAM(AbstractFilter):
         self.linearization = linearization
         self.iterations = int(iterations)
         self.truth = truth
+        self.blocks = _check_blocks(blocks, self.capacity)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, capacity: int | None = None, **kwargs) -> EKFSLAM:
@@ -413,6 +444,50 @@ class EKFSLAM(AbstractFilter):
         if lin is not None:  # x_{k+1|k} is the first estimate of the new pose
             lin = Linearization(pose=xv, landmarks=lin.landmarks, step=k)
         return (xv, Pvv, Phi), lin
+
+    # -- leading blocks (see the class docstring) ---------------------------------------------
+    def leading_blocks(self):
+        return self.blocks
+
+    def restricted(self, slots):
+        if slots == self.capacity:
+            return self
+        return dataclasses.replace(self, capacity=int(slots), blocks=())
+
+    def resize_state(self, state, slots):
+        """`state` on the leading `slots` landmark slots: cut, or padded with empty slots."""
+        nb = 3 + 2 * slots
+
+        def fit(a, m, fill):  # the leading axis cut or padded to m
+            if m <= a.shape[0]:
+                return a[:m]
+            return jnp.concatenate([a, jnp.full((m - a.shape[0],) + a.shape[1:], fill, a.dtype)])
+
+        n = state.mean.shape[0]
+        cov = state.cov[:nb, :nb] if nb <= n else jnp.pad(state.cov, [(0, nb - n)] * 2)
+        lin = state.lin
+        if lin is not None:
+            lin = Linearization(lin.pose, fit(lin.landmarks, slots, 0), lin.step)
+        return EKFState(
+            fit(state.mean, nb, 0),
+            cov,
+            fit(state.active, slots, False),
+            fit(state.slot_id, slots, -1),
+            state.dropped,
+            state.bad_data,
+            lin,
+        )
+
+    def slots_needed(self, state, meas):
+        """The leading slots the next update must see: every active slot and every slot the
+        valid observations could fill (``capacity`` when a known id is out of range)."""
+        N = self.capacity
+        last = jnp.max(jnp.where(state.active, jnp.arange(1, state.active.shape[0] + 1), 0))
+        valid = meas.valid
+        if self.association == "known":
+            top = jnp.where((meas.ids >= 0) & (meas.ids < N), meas.ids + 1, N)
+            return jnp.maximum(last, jnp.max(jnp.where(valid, top, 0)))
+        return jnp.minimum(last + jnp.sum(valid), N)
 
     def update(self, state, params, meas, *, key=None):
         R = params.R.astype(state.mean.dtype)
@@ -610,28 +685,28 @@ class EKFSLAM(AbstractFilter):
             S = symmetrize(HPHt.reshape(2 * k, 2 * k) + R_blocks)
             L = cholesky(S)
             PHt = PHt.reshape(n, 2 * k)
-            W1 = solve_lower(L, PHt.T).T  # P H^T L^-T
+            Wt = solve_lower(L, PHt.T)  # (P H^T L^-T)^T, rows contiguous for the downdate
             v = solve_lower(L, nu.reshape(-1))
-            return Hv, Hf, PHt, L, W1, v
+            return Hv, Hf, PHt, L, Wt, v
 
-        def corrected(W1, v):
-            new = mean + W1 @ v
+        def corrected(Wt, v):
+            new = mean + v @ Wt
             return new.at[2].set(wrap_angle(new[2]))
 
         point = mean
         if self.iterations > 1:
 
             def iterate(_, point):
-                *_, W1, v = linearize(point)
-                return corrected(W1, v)
+                *_, Wt, v = linearize(point)
+                return corrected(Wt, v)
 
             point = jax.lax.fori_loop(0, self.iterations - 1, iterate, point)
-        Hv, Hf, PHt, L, W1, v = linearize(point)
-        new_mean = corrected(W1, v)
+        Hv, Hf, PHt, L, Wt, v = linearize(point)
+        new_mean = corrected(Wt, v)
         if self.form == "cholesky":
-            cov = _downdate(cov, W1, upd)
+            cov = _downdate(cov, Wt, upd)
         else:  # Joseph: (I - K H) P (I - K H)^T + K R K^T, without forming I - K H
-            K = jsl.solve_triangular(L, W1.T, lower=True, trans="T").T  # P H^T S^-1
+            K = jsl.solve_triangular(L, Wt, lower=True, trans="T").T  # P H^T S^-1
             A = cov - K @ PHt.T
             AHt = times_Ht(A, Hv, Hf).reshape(n, 2 * k)
             Rblk = jsl.block_diag(*jnp.where(mask, R, 0.0)) if k > 1 else jnp.where(mask[0], R, 0.0)
@@ -714,6 +789,27 @@ class EKFSLAM(AbstractFilter):
         assoc = jnp.where(new & ~fits, DROPPED, assoc)
         state = EKFState(mean, cov, active, slot_id, dropped, state.bad_data, lin)
         return state, assoc
+
+
+def _check_blocks(blocks, capacity):
+    """`blocks` as ascending leading-block capacities below `capacity` (an int ``k``: ``k``
+    evenly spaced, ``ceil(capacity j / (k + 1))`` for ``j = 1..k``)."""
+    msg = f"EKFSLAM: blocks must be an int, a sequence of ints or 'auto', got {blocks!r}"
+    if isinstance(blocks, str) and blocks == "auto":
+        blocks = min(7, capacity // 64)
+    if isinstance(blocks, bool):
+        raise TypeError(msg)
+    if isinstance(blocks, int):
+        if blocks < 0:
+            raise ValueError(f"EKFSLAM: the number of blocks must be >= 0, got {blocks}")
+        blocks = [-(-capacity * j // (blocks + 1)) for j in range(1, blocks + 1)]
+    try:
+        sizes = [operator.index(b) for b in blocks]
+    except TypeError:
+        raise TypeError(msg) from None
+    if any(b < 1 or b > capacity for b in sizes):
+        raise ValueError(f"EKFSLAM: blocks must lie in [1, capacity={capacity}], got {sizes}")
+    return tuple(sorted(set(sizes) - {capacity}))
 
 
 def _check_choice(name, value, choices):
