@@ -2,6 +2,7 @@
 jaxslam against a plain-numpy per-run loop of the same filter, side by side in one process.
 
     python experiments/bench_montecarlo.py [--data ../shared/data/bailey_webmap] [--runs 1 100 1000]
+        [--blocks 0 3]
         [--fastslam --particles 100 1000 --fastslam-runs 1 100 --fastslam-epochs N
          --numpy-epochs 40 --fastslam-only]
 
@@ -130,6 +131,13 @@ def main(argv=None):
     p.add_argument("--data", default=str(HERE.parent.parent / "shared" / "data" / "bailey_webmap"))
     p.add_argument("--runs", type=int, nargs="+", default=[1, 100, 1000])
     p.add_argument("--numpy-runs", type=int, default=3)
+    p.add_argument(
+        "--blocks",
+        type=int,
+        nargs="+",
+        default=[0, 3],
+        help="EKF leading blocks of each jaxslam row (EKFSLAM(blocks=K); default 0 3)",
+    )
     p.add_argument("--out", default="bench_out")
     p.add_argument(
         "--fastslam", action="store_true", help="also FastSLAM 1.0/2.0 vs numpy FastSLAM 1.0"
@@ -150,7 +158,7 @@ def main(argv=None):
     )
     args = p.parse_args(argv)
     scn = js.data.load_webmap(args.data, loops=1)
-    ekf = js.EKFSLAM.from_scenario(scn, association="nn", capacity=scn.num_landmarks + 5)
+    capacity = scn.num_landmarks + 5
     print(f"device: {jax.devices()[0].device_kind}, cores: {os.cpu_count()}, float64")
     rows = []
     if args.fastslam_only:
@@ -159,24 +167,31 @@ def main(argv=None):
         np_rate = numpy_rate(scn, args.numpy_runs)
         print(f"numpy per-run loop: {np_rate:,.0f} run-epochs/s ({args.numpy_runs} runs timed)")
         print(
-            f"{'runs':>6} {'compile s':>10} {'run s':>8} {'jaxslam run-epochs/s':>22} {'x numpy':>8}"
+            f"{'runs':>6} {'blocks':>6} {'compile s':>10} {'run s':>8} "
+            f"{'jaxslam run-epochs/s':>22} {'x numpy':>8}"
         )
-    for runs in args.runs:
-        res = js.montecarlo(ekf, scn.noise(), scn, runs=runs, key=jr.key(0))
-        rate = runs * res.epochs / res.run_seconds
-        rows.append(
-            dict(
-                runs=runs,
-                compile_seconds=res.compile_seconds,
-                run_seconds=res.run_seconds,
-                jaxslam_run_epochs_per_second=rate,
-                numpy_run_epochs_per_second=np_rate,
-                ratio=rate / np_rate,
+    for blocks in [] if args.fastslam_only else args.blocks:
+        ekf = js.EKFSLAM.from_scenario(scn, association="nn", capacity=capacity, blocks=blocks)
+        for runs in args.runs:
+            res = js.montecarlo(ekf, scn.noise(), scn, runs=runs, key=jr.key(0))
+            rate = runs * res.epochs / res.run_seconds
+            rows.append(
+                dict(
+                    runs=runs,
+                    capacity=capacity,
+                    blocks=list(ekf.blocks),
+                    compile_seconds=res.compile_seconds,
+                    run_seconds=res.run_seconds,
+                    jaxslam_run_epochs_per_second=rate,
+                    numpy_run_epochs_per_second=np_rate,
+                    ratio=rate / np_rate,
+                )
             )
-        )
-        print(
-            f"{runs:>6} {res.compile_seconds:>10.2f} {res.run_seconds:>8.2f} {rate:>22,.0f} {rate / np_rate:>8.1f}"
-        )
+            print(
+                f"{runs:>6} {blocks:>6} {res.compile_seconds:>10.2f} {res.run_seconds:>8.2f} "
+                f"{rate:>22,.0f} {rate / np_rate:>8.1f}",
+                flush=True,
+            )
     fs_rows = []
     if args.fastslam:
         fs_rows = fastslam_rows(

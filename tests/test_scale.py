@@ -230,3 +230,23 @@ def test_a_repeated_study_reuses_its_compiled_program(tmp_path):
     d = run(sim_noise=other)
     assert len(mc._COMPILED) == 2  # the simulator's noise changed the program
     assert not np.array_equal(d.anees_pose, a.anees_pose)
+
+
+def test_default_chunks_keep_cpu_filter_states_in_cache(webmap):
+    """On a CPU a chunk's filter states stay near 4 MiB (at least 32 runs), bounded above by
+    the memory budget; a FastSLAM state bigger than that gets the floor."""
+    import jax
+
+    from jaxslam.montecarlo import default_chunk_size
+
+    assert jax.default_backend() == "cpu"
+    for cap in (35, 70, 300):
+        f = js.EKFSLAM.from_scenario(webmap, capacity=cap)
+        n = 3 + 2 * cap
+        size = default_chunk_size(f, webmap.noise(), webmap)
+        assert 32 <= size <= 1024
+        state_bytes = 8 * (n * n + n) + 5 * cap + 5  # mean, cov, active, slot_id, counters
+        assert size == max(32, 4 * 2**20 // state_bytes)
+    fs = js.FastSLAM.from_scenario(webmap, num_particles=1000)
+    assert default_chunk_size(fs, webmap.noise(), webmap) == 32
+    assert default_chunk_size(fs, webmap.noise(), webmap, budget=2**26) < 32
