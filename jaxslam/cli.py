@@ -776,7 +776,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="auto|K|B1,B2,...",
         help="EKF: grow the state through K evenly spaced leading blocks of slots (or these "
         "sizes) as landmarks are mapped (default auto: one per 64 slots of capacity, at most "
-        "7; 0: the whole state throughout)",
+        "7, where the log is long enough to repay the compile; 0: the whole state throughout)",
     )
     rp.add_argument("--config", metavar="JSON", help="a log.json replacing the log's own")
     rp.add_argument("--no-plots", action="store_true", help="skip map.png and nis.png")

@@ -106,9 +106,10 @@ def replay(
     - `num_particles`, `seed`: FastSLAM only.
     - `blocks`: EKF only: the leading blocks of slots the state grows through (`EKFSLAM`'s
       `blocks`): a long log is replayed on the slots it has mapped so far, at the price of one
-      more copy of the epoch in the compiled program per block. ``"auto"`` (default, see
-      `EKFSLAM`; Victoria Park, capacity 500: 7 blocks, 3.2x faster, compile 6 -> ~40 s);
-      ``0``: the whole state throughout.
+      more copy of the epoch in the compiled program per block. ``"auto"`` (default):
+      `EKFSLAM`'s ``"auto"`` where the log is long enough to repay the compile (epochs x
+      state size^2 >= 2e9, ~10 s of whole-state filtering on one core), else none (Victoria
+      Park, capacity 500: 7 blocks, 4.5x faster, compile 7 -> 34 s); ``0``: none.
     """
     import jax
 
@@ -243,6 +244,8 @@ def _setup(
     params = cfg.noise() if noise is None else noise
     kw = dict(association=association, gate_accept=ga, gate_new=gn)
     if filter == "ekf":
+        if isinstance(blocks, str) and blocks == "auto" and not _repays_blocks(meas, capacity):
+            blocks = 0
         filt = F.EKFSLAM(motion, sensor, capacity, update_mode=update, blocks=blocks, **kw)
         key = None
     else:
@@ -253,6 +256,14 @@ def _setup(
     cov0 = jnp.asarray(cfg.initial_cov, dtype)
     settings = {"capacity": capacity, "gate_accept": ga, "gate_new": gn, "max_steps": max_steps}
     return log, filt, params, ep, key, pose0, cov0, settings
+
+
+def _repays_blocks(meas, capacity: int) -> bool:
+    """Whether leading blocks repay their compile time on this log: an EKF epoch on the whole
+    state costs ~6 ns per covariance entry on one CPU core and each block compiles in ~4 s, so
+    a log needs about 2e9 epoch-entries (~10 s of whole-state filtering) to gain."""
+    n = 3 + 2 * capacity
+    return meas.num_epochs * n * n >= 2e9
 
 
 def _finite_or_none(v: float):

@@ -84,7 +84,7 @@ def test_blocks_under_vmap_equal_separate_runs(webmap, axis_name):
     data = jax.vmap(js.simulate, (0, None))(keys, webmap)
     meas = jax.tree.map(lambda a: a[:, :200], data.measurements)
     full = js.EKFSLAM.from_scenario(webmap)
-    grow = js.EKFSLAM.from_scenario(webmap, blocks=BLOCKS)
+    grow = js.EKFSLAM.from_scenario(webmap, blocks=(5,))
     run = lambda f: lambda m: js.run_filter(f, webmap.noise(), m)  # noqa: E731
     a = jax.vmap(run(full))(meas)
     b = jax.vmap(run(grow), axis_name=axis_name)(meas)
@@ -149,3 +149,13 @@ def test_cli_blocks_option(tmp_path):
         main(["montecarlo", "--filter", "fastslam2", "--blocks", "2", "--runs", "1"])
     with pytest.raises(SystemExit):  # argparse: not a number of blocks nor sizes
         main(["montecarlo", "--blocks", "x", "--runs", "1"])
+
+
+def test_replay_uses_blocks_only_where_they_repay_the_compile():
+    from types import SimpleNamespace
+
+    from jaxslam.replay import _repays_blocks
+
+    assert _repays_blocks(SimpleNamespace(num_epochs=7230), 500)  # Victoria Park
+    assert not _repays_blocks(SimpleNamespace(num_epochs=280), 150)  # its first minute
+    assert not _repays_blocks(SimpleNamespace(num_epochs=1000), 400)  # a short log

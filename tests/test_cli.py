@@ -204,13 +204,13 @@ def test_bench_writes_a_complete_report(tmp_path):
     cfg = tmp_path / "small.json"
     cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
     out = tmp_path / "bench"
-    argv = ["bench", "--config", str(cfg), "--runs", "2", "--capacity", "8", "--blocks", "0", "2"]
+    argv = ["bench", "--config", str(cfg), "--runs", "2", "--capacity", "8", "--blocks", "0", "1"]
     assert main([*argv, "--capacity-runs", "3", "--epochs", "4", "--out", str(out)]) == 0
     b = json.loads((out / "bench.json").read_text())
     plain, grown = b["montecarlo"]
     for mc in plain, grown:
         assert mc["runs"] == 2 and mc["run_epochs_per_second"] > 0 and mc["compile_seconds"] > 0
-    assert plain["blocks"] == [] and grown["blocks"] == [8, 16]  # capacity 24
+    assert plain["blocks"] == [] and grown["blocks"] == [12]  # capacity 24
     (row,) = b["capacity_scaling"]
     assert row["state_dim"] == 19 and row["runs"] == 3 and row["epochs"] == 4
     assert row["xla_peak_bytes"] is None or row["xla_peak_bytes"] > 3 * 19 * 19 * 8

@@ -57,6 +57,11 @@ a = js.montecarlo(f, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8)
 b = js.montecarlo(f, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8, devices=jax.local_devices()[:1])
 np.testing.assert_allclose(a.anees_pose, b.anees_pose, rtol=1e-12)
 np.testing.assert_allclose(a.per_run["ate"], b.per_run["ate"], rtol=1e-12)
+# Leading blocks: the phase schedule is agreed over the sharded runs axis (a cross-device max).
+g = js.EKFSLAM.from_scenario(scn, association="nn", blocks=(8,))
+c = js.montecarlo(g, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8)
+np.testing.assert_allclose(c.anees_pose, b.anees_pose, rtol=1e-10)
+np.testing.assert_allclose(c.per_run["ate"], b.per_run["ate"], rtol=1e-10)
 print("ok", a.summary()["anees_pose"])
 """
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")

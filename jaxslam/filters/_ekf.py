@@ -799,7 +799,8 @@ def _check_blocks(blocks, capacity):
         blocks = min(7, capacity // 64)
     if isinstance(blocks, bool):
         raise TypeError(msg)
-    if isinstance(blocks, int):
+    if hasattr(blocks, "__index__"):  # a number of blocks (int, numpy integer)
+        blocks = operator.index(blocks)
         if blocks < 0:
             raise ValueError(f"EKFSLAM: the number of blocks must be >= 0, got {blocks}")
         blocks = [-(-capacity * j // (blocks + 1)) for j in range(1, blocks + 1)]
