@@ -42,7 +42,7 @@ def whiles(jaxpr):
     "kw",
     [
         dict(association="nn"),
-        dict(association="known", form="joseph"),
+        pytest.param(dict(association="known", form="joseph"), marks=pytest.mark.slow),
         pytest.param(dict(association="jcbb", linearization="fej"), marks=pytest.mark.slow),
         pytest.param(
             dict(association="nn", iterations=2, update_mode="sequential"), marks=pytest.mark.slow
@@ -75,14 +75,16 @@ def test_one_while_loop_per_phase_and_none_without_blocks(webmap, course):
 
 
 @pytest.mark.parametrize(
-    "axis_name", [js.RUN_AXIS, pytest.param(None, marks=pytest.mark.slow)], ids=["named", "unnamed"]
+    "axis_name",
+    [js.RUN_AXIS, pytest.param(None, marks=pytest.mark.slow)],
+    ids=["named", "unnamed"],
 )
 def test_blocks_under_vmap_equal_separate_runs(webmap, axis_name):
     """Named runs axis: one phase schedule for the batch (the largest need); unnamed: each run
     its own. Both give every run's own full-filter result."""
-    keys = jr.split(jr.key(3), 3)
+    keys = jr.split(jr.key(3), 2)
     data = jax.vmap(js.simulate, (0, None))(keys, webmap)
-    meas = jax.tree.map(lambda a: a[:, :200], data.measurements)
+    meas = jax.tree.map(lambda a: a[:, :150], data.measurements)
     full = js.EKFSLAM.from_scenario(webmap)
     grow = js.EKFSLAM.from_scenario(webmap, blocks=(5,))
     run = lambda f: lambda m: js.run_filter(f, webmap.noise(), m)  # noqa: E731

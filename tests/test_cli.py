@@ -199,18 +199,20 @@ def test_variant_options_are_checked():
         main(["montecarlo", "--filter", "ekf", "--iterations", "3", "--runs", "1"])
 
 
-def test_bench_writes_a_complete_report(tmp_path):
+@pytest.mark.parametrize("blocks", [["0"], pytest.param(["0", "1"], marks=pytest.mark.slow)])
+def test_bench_writes_a_complete_report(tmp_path, blocks):
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
     cfg = tmp_path / "small.json"
     cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
     out = tmp_path / "bench"
-    argv = ["bench", "--config", str(cfg), "--runs", "2", "--capacity", "8", "--blocks", "0", "1"]
+    argv = ["bench", "--config", str(cfg), "--runs", "2", "--capacity", "8", "--blocks", *blocks]
     assert main([*argv, "--capacity-runs", "3", "--epochs", "4", "--out", str(out)]) == 0
     b = json.loads((out / "bench.json").read_text())
-    plain, grown = b["montecarlo"]
-    for mc in plain, grown:
+    rows = b["montecarlo"]
+    assert len(rows) == len(blocks)
+    for mc in rows:
         assert mc["runs"] == 2 and mc["run_epochs_per_second"] > 0 and mc["compile_seconds"] > 0
-    assert plain["blocks"] == [] and grown["blocks"] == [12]  # capacity 24
+    assert [r["blocks"] for r in rows] == [[], [12]][: len(blocks)]  # capacity 24
     (row,) = b["capacity_scaling"]
     assert row["state_dim"] == 19 and row["runs"] == 3 and row["epochs"] == 4
     assert row["xla_peak_bytes"] is None or row["xla_peak_bytes"] > 3 * 19 * 19 * 8

@@ -57,11 +57,6 @@ a = js.montecarlo(f, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8)
 b = js.montecarlo(f, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8, devices=jax.local_devices()[:1])
 np.testing.assert_allclose(a.anees_pose, b.anees_pose, rtol=1e-12)
 np.testing.assert_allclose(a.per_run["ate"], b.per_run["ate"], rtol=1e-12)
-# Leading blocks: the phase schedule is agreed over the sharded runs axis (a cross-device max).
-g = js.EKFSLAM.from_scenario(scn, association="nn", blocks=(8,))
-c = js.montecarlo(g, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8)
-np.testing.assert_allclose(c.anees_pose, b.anees_pose, rtol=1e-10)
-np.testing.assert_allclose(c.per_run["ate"], b.per_run["ate"], rtol=1e-10)
 print("ok", a.summary()["anees_pose"])
 """
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
@@ -71,6 +66,32 @@ print("ok", a.summary()["anees_pose"])
     assert out.returncode == 0, out.stderr[-3000:]
     ref = reference(scn, 8, association="nn")
     assert np.isclose(float(out.stdout.split()[-1]), ref.summary()["anees_pose"], rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_sharded_study_with_leading_blocks_equals_unsharded(tmp_path):
+    """The EKF's phase schedule is agreed over the sharded runs axis (a cross-device max)."""
+    cfg, scn = small_config(tmp_path)
+    code = f"""
+import json, jax
+jax.config.update("jax_enable_x64", True)
+import jax.random as jr, numpy as np, jaxslam as js
+assert len(jax.local_devices()) == 4, jax.local_devices()
+scn = js.Scenario.from_dict(json.load(open({str(cfg)!r})))
+g = js.EKFSLAM.from_scenario(scn, association="nn", blocks=(8,))
+c = js.montecarlo(g, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8)
+print("ok", c.summary()["anees_pose"], c.per_run["ate"].tolist())
+"""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    ref = reference(scn, 8, association="nn")
+    line = out.stdout.strip().splitlines()[-1]
+    anees, ate = line.split(" ", 2)[1:]
+    assert np.isclose(float(anees), ref.summary()["anees_pose"], rtol=1e-10)
+    np.testing.assert_allclose(json.loads(ate), ref.per_run["ate"], rtol=1e-10)
 
 
 def _free_port():
@@ -203,6 +224,7 @@ def test_killed_study_resumes_to_the_same_result(tmp_path):
     assert r.returncode == 2 and "different study" in r.stderr
 
 
+@pytest.mark.slow
 def test_a_repeated_study_reuses_its_compiled_program(tmp_path):
     """`js.montecarlo` keeps the executables of this process keyed by the lowered program: the
     same study again (or with other filter noise or keys, which are arguments) reuses one; a

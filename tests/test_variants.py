@@ -233,6 +233,7 @@ def test_two_point_transition_jacobian_is_F_x_for_every_model():
         np.testing.assert_allclose(two, jax.jacfwd(m.__call__)(pose, u, 0.1), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_ideal_and_fej_stay_consistent_where_the_standard_ekf_does_not(webmap):
     """One loop of the reference map, known association, 30 runs through `montecarlo`: the
     standard EKF turns over-confident as the loop goes on (SLAM_REFERENCE §6) and its average
