@@ -28,13 +28,13 @@ def assert_same(a, b, atol=1e-11):
             np.testing.assert_array_equal(x, y)
 
 
-def whiles(jaxpr):
-    """The number of while loops in a jaxpr and its sub-jaxprs."""
+def count(jaxpr, primitive="while"):
+    """The number of `primitive` equations in a jaxpr and its sub-jaxprs."""
     n = 0
     for eqn in jaxpr.eqns:
-        n += eqn.primitive.name == "while"
+        n += eqn.primitive.name == primitive
         for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            n += whiles(sub)
+            n += count(sub, primitive)
     return n
 
 
@@ -65,13 +65,13 @@ def test_leading_blocks_give_the_full_filter(webmap, course, kw):
 
 
 def test_one_while_loop_per_phase_and_none_without_blocks(webmap, course):
-    def count(filt):
+    def whiles(filt):
         jaxpr = jax.make_jaxpr(lambda m: js.run_filter(filt, webmap.noise(), m).pose)(course)
-        return whiles(jaxpr.jaxpr)
+        return count(jaxpr.jaxpr)
 
     plain = js.EKFSLAM.from_scenario(webmap)
-    assert count(plain) == 0
-    assert count(js.EKFSLAM.from_scenario(webmap, blocks=BLOCKS)) == len(BLOCKS) + 1
+    assert whiles(plain) == 0
+    assert whiles(js.EKFSLAM.from_scenario(webmap, blocks=BLOCKS)) == len(BLOCKS) + 1
 
 
 @pytest.mark.parametrize(
@@ -90,6 +90,9 @@ def test_blocks_under_vmap_equal_separate_runs(webmap, axis_name):
     run = lambda f: lambda m: js.run_filter(f, webmap.noise(), m)  # noqa: E731
     a = jax.vmap(run(full))(meas)
     b = jax.vmap(run(grow), axis_name=axis_name)(meas)
+    # Named: each phase's loop condition takes the batch's largest need (one schedule).
+    jaxpr = jax.make_jaxpr(jax.vmap(run(grow), axis_name=axis_name))(meas).jaxpr
+    assert count(jaxpr, "pmax") == (1 if axis_name else 0)
     assert_same((a.pose_cov, a.info, a.final_state), (b.pose_cov, b.info, b.final_state))
 
 
