@@ -44,51 +44,55 @@ def reference(scn, runs, association="known"):
     return js.montecarlo(f, scn.noise(), scn, runs=runs, key=jr.key(0), chunk_size=runs)
 
 
-def test_sharded_over_devices_equals_unsharded(tmp_path):
-    cfg, scn = small_config(tmp_path)
+def on_four_devices(cfg, body):
+    """Run `body` (Python, with `scn` the scenario of `cfg`) in a fresh process with four
+    virtual CPU devices; returns its last line of output."""
     code = f"""
 import json, jax
 jax.config.update("jax_enable_x64", True)
 import jax.random as jr, numpy as np, jaxslam as js
 assert len(jax.local_devices()) == 4, jax.local_devices()
 scn = js.Scenario.from_dict(json.load(open({str(cfg)!r})))
+{body}
+"""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_sharded_over_devices_equals_unsharded(tmp_path):
+    cfg, scn = small_config(tmp_path)
+    line = on_four_devices(
+        cfg,
+        """
 f = js.EKFSLAM.from_scenario(scn, association="nn")
 a = js.montecarlo(f, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8)
 b = js.montecarlo(f, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8, devices=jax.local_devices()[:1])
 np.testing.assert_allclose(a.anees_pose, b.anees_pose, rtol=1e-12)
 np.testing.assert_allclose(a.per_run["ate"], b.per_run["ate"], rtol=1e-12)
 print("ok", a.summary()["anees_pose"])
-"""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+""",
     )
-    assert out.returncode == 0, out.stderr[-3000:]
     ref = reference(scn, 8, association="nn")
-    assert np.isclose(float(out.stdout.split()[-1]), ref.summary()["anees_pose"], rtol=1e-12)
+    assert np.isclose(float(line.split()[-1]), ref.summary()["anees_pose"], rtol=1e-12)
 
 
 @pytest.mark.slow
 def test_sharded_study_with_leading_blocks_equals_unsharded(tmp_path):
     """The EKF's phase schedule is agreed over the sharded runs axis (a cross-device max)."""
     cfg, scn = small_config(tmp_path)
-    code = f"""
-import json, jax
-jax.config.update("jax_enable_x64", True)
-import jax.random as jr, numpy as np, jaxslam as js
-assert len(jax.local_devices()) == 4, jax.local_devices()
-scn = js.Scenario.from_dict(json.load(open({str(cfg)!r})))
+    line = on_four_devices(
+        cfg,
+        """
 g = js.EKFSLAM.from_scenario(scn, association="nn", blocks=(8,))
 c = js.montecarlo(g, scn.noise(), scn, runs=8, key=jr.key(0), chunk_size=8)
 print("ok", c.summary()["anees_pose"], c.per_run["ate"].tolist())
-"""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+""",
     )
-    assert out.returncode == 0, out.stderr[-3000:]
     ref = reference(scn, 8, association="nn")
-    line = out.stdout.strip().splitlines()[-1]
     anees, ate = line.split(" ", 2)[1:]
     assert np.isclose(float(anees), ref.summary()["anees_pose"], rtol=1e-10)
     np.testing.assert_allclose(json.loads(ate), ref.per_run["ate"], rtol=1e-10)

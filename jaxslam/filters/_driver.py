@@ -241,5 +241,6 @@ def _grow(filt, body, state0, xs, length: int, blocks: tuple[int, ...]):
             return k + 1, state, out
 
         k, state, out = jax.lax.while_loop(fits, epoch, (k, state, out))
-        state = filt.resize_state(state, sizes[i + 1] if not last else B)
+        if not last:  # pad on to the next block
+            state = filt.resize_state(state, sizes[i + 1])
     return state, out
