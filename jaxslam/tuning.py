@@ -44,7 +44,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, PyTree
 
 from . import metrics
-from .filters import EKFSLAM, AbstractFilter, SaveAt, run_filter
+from .filters import EKFSLAM, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import AbstractMotionModel, AbstractObservationModel, NoiseParams
 from .sim import Measurements, Scenario, SimData, simulate
 
@@ -316,7 +316,7 @@ def _traces(filt, params, data, *, pose, init_pose, init_cov, checkpoint_every, 
             checkpoint_every=ce,
         )
 
-    return jax.vmap(one)(meas, keys), truth
+    return jax.vmap(one, axis_name=RUN_AXIS)(meas, keys), truth
 
 
 def _need_truth(truth, name):

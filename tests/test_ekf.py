@@ -105,6 +105,65 @@ def test_update_and_augment_equal_numpy_reference(seed, mode, form):
     assert np.linalg.eigvalsh(C).min() > 0
 
 
+@pytest.mark.parametrize("form", ["cholesky", "joseph"])
+@pytest.mark.parametrize("updated", [(), (6,), (0, 3, 5, 9), (1, 2, 4, 7, 8), tuple(range(11))])
+def test_many_slot_update_equals_numpy_reference(updated, form):
+    """Eleven observation slots, more than one bucket of `_DOWNDATE_BLOCK`: the updated slots
+    are scattered among invalid ones, the update runs on the fewest leading buckets of them
+    (sorted first) and must equal the dense batch update over just the updated observations,
+    with the joint likelihood and the whitened innovations in observation-slot order; under
+    a named vmap (one bucket for the batch) and an unnamed one each run keeps its own result."""
+    from jaxslam.filters._ekf import _DOWNDATE_BLOCK
+
+    M, N = 11, 12
+    assert M > 2 * _DOWNDATE_BLOCK
+    rng = np.random.default_rng(7)
+    x, P, state = random_state(rng, N, N)
+    ekf = js.EKFSLAM(js.Bicycle(WB), js.RangeBearing(), N, association="known", form=form)
+    lm_of = rng.permutation(N)[:M]  # slot i observes landmark lm_of[i]
+    z = np.stack([ref.range_bearing(x[:3], x[3 + 2 * j : 5 + 2 * j]) for j in lm_of]) + rng.normal(
+        size=(M, 2)
+    ) * [0.1, 0.02]
+    upd = np.isin(np.arange(M), updated)
+
+    def meas(mask):
+        return epoch(np.where(mask[:, None], z, 0.0), mask, np.where(mask, lm_of, -1))
+
+    st, info = ekf.update(state, NOISE, meas(upd))
+    idx = lm_of[upd]
+    xr, Pr = ref.ekf_update(x, P, z[upd], idx, R, batch=True, form=form)
+    np.testing.assert_allclose(st.mean, xr, atol=1e-10)
+    np.testing.assert_allclose(st.cov, Pr, atol=1e-10)
+    white = np.asarray(info.whitened)
+    assert np.all(white[~upd] == 0)
+    if len(idx):
+        nu, H = ref._stacked_observation(x, z[upd], idx)
+        S = H @ P @ H.T + np.kron(np.eye(len(idx)), R)
+        Lr = np.linalg.cholesky(S)
+        np.testing.assert_allclose(white[upd].reshape(-1), np.linalg.solve(Lr, nu), atol=1e-10)
+        loglik = -0.5 * (nu @ np.linalg.solve(S, nu) + np.linalg.slogdet(S)[1])
+        loglik -= len(idx) * np.log(2 * np.pi)
+        np.testing.assert_allclose(float(info.loglik), loglik, rtol=1e-12)
+    else:
+        assert float(info.loglik) == 0.0
+        np.testing.assert_array_equal(st.cov, state.cov)
+    if form == "cholesky":
+        C = np.asarray(st.cov)
+        np.testing.assert_array_equal(C, C.T)
+
+    # A batch of this epoch and one with a single updated slot.
+    small = np.zeros(M, bool)
+    small[updated[:1]] = True
+    batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), meas(upd), meas(small))
+    one = ekf.update(state, NOISE, meas(small))
+    for axis_name in (js.RUN_AXIS, None):
+        sts, infos = jax.vmap(lambda m: ekf.update(state, NOISE, m), axis_name=axis_name)(batch)
+        for r, (s_ref, i_ref) in enumerate([(st, info), one]):
+            np.testing.assert_allclose(sts.cov[r], s_ref.cov, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(sts.mean[r], s_ref.mean, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(infos.whitened[r], i_ref.whitened, rtol=0, atol=1e-12)
+
+
 def test_nearest_neighbour_equals_numpy_reference():
     rng = np.random.default_rng(3)
     x, P, state = random_state(rng, 4, 8)

@@ -27,7 +27,7 @@ from ._association import (
     individual_compatibility,
     nearest_neighbour,
 )
-from ._base import AbstractFilter
+from ._base import RUN_AXIS, AbstractFilter
 from ._jcbb import jcbb
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -69,10 +69,12 @@ def _outer_downdate_jvp(primals, tangents):
 
 def _downdate(P, Wt, upd):
     """``P - Wt^T Wt`` for the whitened gain ``Wt = L^-1 H P`` ``(2k, n)`` of ``k`` observation
-    slots, of which those with ``upd == False`` have zero rows. Up to `_DOWNDATE_BLOCK` slots
-    it is one pass; above, the updated slots are moved to the front and each block of them is
-    applied only if it holds one (``lax.cond``: a long log whose scans hold a few observations
-    in many padded slots pays for the observations it has, not for the padding).
+    slots, updated slots first (``upd`` sorted, the others' rows zero). Up to
+    `_DOWNDATE_BLOCK` slots it is one pass; above, each block of slots is applied only if it
+    holds an updated one (``lax.cond``: a long log whose scans hold a few observations in many
+    padded slots pays for the observations it has, not for the padding). A pass of more rows
+    is not cheaper than two: XLA's fused pass of 16 outer products per entry measured 4x the
+    time of one of 8 at n = 1003.
 
     ``Wt`` is materialised first (an optimisation barrier): XLA would otherwise fuse the
     elementwise (unrolled) triangular solve that makes it into the pass over ``P`` and
@@ -81,14 +83,40 @@ def _downdate(P, Wt, upd):
     k = upd.shape[0]
     if k <= _DOWNDATE_BLOCK:
         return _outer_downdate(P, Wt)
-    order = jnp.argsort(~upd, stable=True)  # updated slots first
-    rows = (2 * order[:, None] + jnp.arange(2)).reshape(-1)
-    Wt, upd = Wt[rows], upd[order]
     B = _DOWNDATE_BLOCK
     for start in range(0, k, B):
         Wb = Wt[2 * start : 2 * min(start + B, k)]
-        P = jax.lax.cond(jnp.any(upd[start : start + B]), _outer_downdate, lambda P, W: P, P, Wb)
+        P = jax.lax.cond(upd[start], _outer_downdate, lambda P, W: P, P, Wb)
     return P
+
+
+def _solve_leading(L, B, upd):
+    """``L^-1 B`` for the Cholesky factor ``L`` ``(2k, 2k)`` of ``S`` and ``B = H P`` ``(2k, n)``
+    with the updated slots first (``upd`` sorted): a masked slot's block of ``S`` is the
+    identity, uncoupled, and its rows of ``B`` are zero, so only the leading rows of the
+    updated slots need the solve. Above `_DOWNDATE_BLOCK` slots it runs on the fewest leading
+    blocks of `_DOWNDATE_BLOCK` slots that hold them (``lax.switch``; under ``vmap`` the
+    batch's largest when the runs axis is named `RUN_AXIS`, otherwise every branch is
+    evaluated)."""
+    k = upd.shape[0]
+    if k <= _DOWNDATE_BLOCK:
+        return solve_lower(L, B)
+    sizes = tuple(range(_DOWNDATE_BLOCK, k, _DOWNDATE_BLOCK)) + (k,)
+    need = jnp.sum(upd)
+    branch = jnp.searchsorted(jnp.asarray(sizes), need)
+    try:  # one branch for the whole batch when the runs axis is named
+        branch = jax.lax.pmax(branch, RUN_AXIS)
+    except NameError:
+        pass
+
+    def leading(b):
+        def solve(L, B):
+            W = solve_lower(L[: 2 * b, : 2 * b], B[: 2 * b])
+            return jnp.concatenate([W, jnp.zeros((2 * (k - b),) + B.shape[1:], B.dtype)])
+
+        return solve
+
+    return jax.lax.switch(branch, [leading(b) for b in sizes], L, B)
 
 
 def _set_rows_and_columns(P, idx, rows):
@@ -638,14 +666,20 @@ class EKFSLAM(AbstractFilter):
         The Jacobians are taken at `points` (FEJ, ideal) or at the estimate; with
         ``iterations > 1`` the update is iterated (Gauss-Newton): at iterate ``x_i`` the
         innovation is ``z - h(x_i) - H_i (x - x_i)`` and ``x_{i+1} = x + K_i nu_i``, the
-        covariance from the last linearisation. ``H`` is never formed: ``P H^T`` gathers the
-        vehicle columns and each observed landmark's two columns (O(n k)); the covariance
-        update is the rank-``2k`` downdate.
+        covariance from the last linearisation. ``H`` is never formed: ``H P`` gathers the
+        vehicle rows and each observed landmark's two rows of ``P`` (O(n k)); the covariance
+        update is the rank-``2k`` downdate. Above `_DOWNDATE_BLOCK` slots the updated ones go
+        first, so the triangular solve (`_solve_leading`) and the downdate (`_downdate`) skip
+        the padding.
         """
         k = slots.shape[0]
         n = mean.shape[0]
         dtype = mean.dtype
         sensor = self.sensor
+        order = None
+        if k > _DOWNDATE_BLOCK:  # updated slots first (`_solve_leading`, `_downdate`)
+            order = jnp.argsort(~upd, stable=True)
+            slots, z, upd = slots[order], z[order], upd[order]
         mask = upd[:, None, None]
         cols = 3 + 2 * slots[:, None] + jnp.arange(2)  # (k, 2)
         eye2 = jnp.eye(2, dtype=dtype)
@@ -678,16 +712,20 @@ class EKFSLAM(AbstractFilter):
                     - jnp.einsum("mab,mb->ma", Hf, dx[cols])
                 )
             nu = jnp.where(upd[:, None], nu, 0.0)
-            PHt = times_Ht(cov, Hv, Hf)  # (n, k, 2)
-            HPHt = jnp.einsum("mab,bkc->makc", Hv, PHt[:3]) + jnp.einsum(
-                "mab,mbkc->makc", Hf, PHt[cols]
+            # H P = (P H^T)^T from the rows of P (P is symmetric): contiguous reads, and the
+            # rows come out as the downdate wants them, with no transpose.
+            HP = jnp.einsum("mab,bn->man", Hv, cov[:3]) + jnp.einsum(
+                "mab,mbn->man", Hf, cov[cols]
+            )  # (k, 2, n)
+            HPHt = jnp.einsum("man,lcn->malc", HP[:, :, :3], Hv) + jnp.einsum(
+                "malb,lcb->malc", HP[:, :, cols], Hf
             )
             S = symmetrize(HPHt.reshape(2 * k, 2 * k) + R_blocks)
             L = cholesky(S)
-            PHt = PHt.reshape(n, 2 * k)
-            Wt = solve_lower(L, PHt.T)  # (P H^T L^-T)^T, rows contiguous for the downdate
+            HP = HP.reshape(2 * k, n)
+            Wt = _solve_leading(L, HP, upd)  # (P H^T L^-T)^T, rows contiguous for the downdate
             v = solve_lower(L, nu.reshape(-1))
-            return Hv, Hf, PHt, L, Wt, v
+            return Hv, Hf, HP.T, L, Wt, v
 
         def corrected(Wt, v):
             new = mean + v @ Wt
@@ -713,7 +751,10 @@ class EKFSLAM(AbstractFilter):
             cov = symmetrize(A - AHt @ K.T + K @ Rblk @ K.T)
         num = jnp.sum(upd).astype(dtype)
         loglik = -0.5 * (v @ v + 2 * jnp.sum(jnp.log(jnp.diagonal(L))) + 2 * num * _LOG_2PI)
-        return new_mean, cov, loglik, v.reshape(k, 2)
+        white = v.reshape(k, 2)
+        if order is not None:  # back in observation-slot order
+            white = jnp.zeros_like(white).at[order].set(white)
+        return new_mean, cov, loglik, white
 
     def _update_heading(self, state, heading):
         P = state.cov
