@@ -87,6 +87,44 @@ def nees_band(runs: int, dof: int, confidence: float = 0.95) -> tuple[float, flo
 # -- per-run statistics (pure JAX, vmappable) -----------------------------------------------------
 
 
+def gated_chi2_sum_band(
+    m: int, dof: int, gate: float, confidence: float = 0.95, *, cells: int = 4096
+) -> tuple[float, float]:
+    """Two-sided band for the sum of ``m`` independent ``chi2_dof`` values each conditioned on
+    being below `gate`: what the summed NIS of ``m`` observations accepted by an NIS gate gives
+    for a consistent filter (the plain ``chi2_{m dof}`` band ignores the gate: its upper end is
+    then out of reach and its lower end too high).
+
+    The conditioned density is discretised on `cells` cells of ``[0, gate]`` (midpoint rule,
+    renormalised) and the ``m``-fold sum's distribution is its ``m``-th convolution power (by
+    FFT); the quantiles are read off its CDF, to about ``m * gate / cells``. A gate that
+    never binds (``inf``, or above all but 1e-12 of the mass) gives `chi2_ppf`'s band."""
+    if int(m) != m or m < 1:
+        raise ValueError(f"gated_chi2_sum_band: m must be a positive integer, got {m!r}")
+    if not gate > 0:
+        raise ValueError(f"gated_chi2_sum_band: gate must be > 0, got {gate!r}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"gated_chi2_sum_band: confidence must be in (0, 1), got {confidence}")
+    a = (1 - confidence) / 2
+    if not math.isfinite(gate) or 1.0 - chi2_cdf(gate, dof) < 1e-12:  # the gate never binds
+        return chi2_ppf(a, m * dof), chi2_ppf(1 - a, m * dof)
+    h = gate / cells
+    x = (np.arange(cells) + 0.5) * h
+    logpdf = (dof / 2 - 1) * np.log(x) - x / 2
+    p = np.exp(logpdf - logpdf.max())
+    p /= p.sum()
+    L = 1 << int(math.ceil(math.log2(m * cells + 1)))
+    pm = np.fft.irfft(np.fft.rfft(p, L) ** m, L)[: m * (cells - 1) + 1]
+    cdf = np.cumsum(np.clip(pm, 0.0, None))
+    cdf /= cdf[-1]
+    centre = (np.arange(cdf.size) + 0.5 * m) * h  # the sum of m cell midpoints
+
+    def q(prob):
+        return float(np.interp(prob, cdf, centre))
+
+    return q(a), q(1 - a)
+
+
 def pose_error(truth: Float[Array, "*K 3"], estimate: Float[Array, "*K 3"]) -> Array:
     """``truth - estimate`` with the heading wrapped."""
     e = truth - estimate

@@ -276,8 +276,12 @@ def _finite_or_none(v: float):
 def nis_statistics(res: ReplayResult, gate_accept: float) -> dict[str, Any]:
     """NIS of the updated observations: the mean (with what a consistent filter gives under the
     acceptance gate, ``E[chi2_2 | chi2_2 < gate]``), and the fraction of epochs whose summed NIS
-    over their ``m`` updates lies inside the two-sided 95 % band of ``chi2_{2m}``."""
-    from .metrics import chi2_ppf
+    over their ``m`` updates lies inside the two-sided 95 % band of ``chi2_{2m}``
+    (`fraction_nis_inside_band`) and inside that of the sum of ``m`` ``chi2_2`` values each
+    below the gate (`fraction_nis_inside_gated_band`, `jaxslam.metrics.gated_chi2_sum_band`;
+    nearest neighbour and JCBB accept an observation only below the gate, known association
+    gates nothing and the two bands are the same)."""
+    from .metrics import chi2_ppf, gated_chi2_sum_band
 
     upd = res.assoc >= 0
     n = int(upd.sum())
@@ -290,23 +294,28 @@ def nis_statistics(res: ReplayResult, gate_accept: float) -> dict[str, Any]:
             "nis_mean_consistent_gated": expected,
             "updates": 0,
             "fraction_nis_inside_band": None,
+            "fraction_nis_inside_gated_band": None,
         }
     m = upd.sum(axis=1)
     tot = np.where(upd, res.nis, 0.0).sum(axis=1)
-    inside = []
-    bands = {}
-    for k in np.unique(m[m > 0]):
-        bands[int(k)] = (chi2_ppf(0.025, 2 * int(k)), chi2_ppf(0.975, 2 * int(k)))
-    for mk, tk in zip(m, tot):
-        if mk > 0:
-            lo, hi = bands[int(mk)]
-            inside.append(lo <= tk <= hi)
+    gated = res.settings.get("association") != "known"
+    ks = [int(k) for k in np.unique(m[m > 0])]
+    bands = {k: (chi2_ppf(0.025, 2 * k), chi2_ppf(0.975, 2 * k)) for k in ks}
+    gbands = {k: gated_chi2_sum_band(k, 2, g if gated else math.inf) for k in ks}
+    used = m > 0
+
+    def inside(b):
+        lo = np.array([b[int(k)][0] if k else 0.0 for k in m])
+        hi = np.array([b[int(k)][1] if k else 0.0 for k in m])
+        return float(np.mean(((tot >= lo) & (tot <= hi))[used]))
+
     return {
         "nis_mean": float(res.nis[upd].mean()),
         "nis_median": float(np.median(res.nis[upd])),
         "nis_mean_consistent_gated": expected,
         "updates": n,
-        "fraction_nis_inside_band": float(np.mean(inside)),
+        "fraction_nis_inside_band": inside(bands),
+        "fraction_nis_inside_gated_band": inside(gbands),
     }
 
 

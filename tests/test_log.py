@@ -396,6 +396,10 @@ def test_simulated_log_replays_like_the_simulator(sim_run, tmp_path):
     assert s["ate_vs_groundtruth"] == pytest.approx(float(ate), abs=1e-5)
     assert s["landmark_rmse"] is not None and s["landmark_rmse_method"] == "by id"
     assert 0.8 < s["nis_mean"] < 2.0 and s["fraction_nis_inside_band"] > 0.85
+    # Nearest neighbour accepts NIS < gate only: the gated band holds ~95 % of the epochs
+    # (measured 0.948), the plain chi2 band more (0.972: its upper end is out of reach).
+    assert s["association"] == "nn"
+    assert abs(s["fraction_nis_inside_gated_band"] - 0.95) < 0.015
     assert s["seconds"] > 0 and s["realtime_factor"] > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["landmarks"] == int(active.sum())

@@ -86,6 +86,26 @@ def test_chi2_band_matches_scipy_and_the_reference_table():
     np.testing.assert_allclose(js.metrics.nees_band(1000, 3), [2.850, 3.154], atol=5e-4)
 
 
+@pytest.mark.parametrize(
+    "m, dof, gate", [(1, 2, 4.0), (3, 2, 4.0), (8, 2, 4.0), (17, 2, 9.0), (4, 3, 5.0)]
+)
+def test_gated_chi2_sum_band_covers_95_percent_of_gated_sums(m, dof, gate):
+    """The band of a sum of m chi2_dof values each below the gate, against 200 000 sampled
+    sums (rejection sampling): its quantiles and its coverage; a gate that never binds gives
+    the plain chi2 band."""
+    rng = np.random.default_rng(m * 10 + dof)
+    x = rng.chisquare(dof, size=(4_000_000, 1))
+    x = x[x[:, 0] < gate][: 200_000 * m].reshape(200_000, m)
+    s = x.sum(axis=1)
+    lo, hi = js.metrics.gated_chi2_sum_band(m, dof, gate)
+    np.testing.assert_allclose([lo, hi], np.quantile(s, [0.025, 0.975]), rtol=0.02)
+    assert abs(np.mean((s >= lo) & (s <= hi)) - 0.95) < 0.003
+    plain = scipy.stats.chi2.ppf([0.025, 0.975], m * dof)
+    assert not np.allclose([lo, hi], plain, rtol=0.02)  # the gate matters here
+    np.testing.assert_allclose(js.metrics.gated_chi2_sum_band(m, dof, 1e3), plain, rtol=1e-10)
+    np.testing.assert_allclose(js.metrics.gated_chi2_sum_band(m, dof, np.inf), plain, rtol=1e-10)
+
+
 def test_ate_is_invariant_to_a_rigid_motion():
     rng = np.random.default_rng(0)
     ref = rng.normal(size=(50, 2)) * 10
