@@ -717,7 +717,15 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--range-bias", type=float, default=0.0, help="true range bias simulated")
     tu.add_argument("--loss", default="nll", help="nll (innovation likelihood), pose or nees")
     tu.add_argument("--solver", default="bfgs", choices=["bfgs", "lm"])
-    tu.add_argument("--max-steps", type=int, default=100)
+    tu.add_argument(
+        "--max-iterations",
+        "--max-steps",
+        dest="max_steps",
+        type=int,
+        default=100,
+        help="solver iterations (--max-steps: the old name; replay's --max-steps is control "
+        "steps per scan)",
+    )
     tu.add_argument("--out", default="tune_out")
     tu.set_defaults(func=cmd_tune)
 

@@ -194,6 +194,18 @@ def test_filter_flags_build_the_variant(argv, expect):
     assert (f.truth is not None) == (f.linearization == "ideal")
 
 
+def test_tune_iterations_flag_and_its_old_name():
+    """`tune --max-iterations` (solver steps; `--max-steps` is its old name) and `replay
+    --max-steps` (control steps per scan) stay apart."""
+    from jaxslam.cli import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["tune"]).max_steps == 100
+    assert p.parse_args(["tune", "--max-iterations", "7"]).max_steps == 7
+    assert p.parse_args(["tune", "--max-steps", "9"]).max_steps == 9
+    assert p.parse_args(["replay", "LOG", "--max-steps", "12"]).max_steps == 12
+
+
 def test_variant_options_are_checked():
     with pytest.raises(SystemExit, match="--iterations goes with --filter iekf"):
         main(["montecarlo", "--filter", "ekf", "--iterations", "3", "--runs", "1"])
