@@ -84,9 +84,6 @@ def nees_band(runs: int, dof: int, confidence: float = 0.95) -> tuple[float, flo
     return chi2_ppf(a, n) / runs, chi2_ppf(1 - a, n) / runs
 
 
-# -- per-run statistics (pure JAX, vmappable) -----------------------------------------------------
-
-
 def gated_chi2_sum_band(
     m: int, dof: int, gate: float, confidence: float = 0.95, *, cells: int = 4096
 ) -> tuple[float, float]:
@@ -123,6 +120,9 @@ def gated_chi2_sum_band(
         return float(np.interp(prob, cdf, centre))
 
     return q(a), q(1 - a)
+
+
+# -- per-run statistics (pure JAX, vmappable) -----------------------------------------------------
 
 
 def pose_error(truth: Float[Array, "*K 3"], estimate: Float[Array, "*K 3"]) -> Array:

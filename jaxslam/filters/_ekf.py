@@ -73,8 +73,8 @@ def _downdate(P, Wt, upd):
     `_DOWNDATE_BLOCK` slots it is one pass; above, each block of slots is applied only if it
     holds an updated one (``lax.cond``: a long log whose scans hold a few observations in many
     padded slots pays for the observations it has, not for the padding). A pass of more rows
-    is not cheaper than two: XLA's fused pass of 16 outer products per entry measured 4x the
-    time of one of 8 at n = 1003.
+    is not cheaper than two: at n = 1003 XLA's fused pass of 16 outer products per entry
+    measured 2.3x (alone) to 4x (in a replay) the time of one of 8.
 
     ``Wt`` is materialised first (an optimisation barrier): XLA would otherwise fuse the
     elementwise (unrolled) triangular solve that makes it into the pass over ``P`` and
