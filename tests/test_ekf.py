@@ -1,6 +1,8 @@
 """EKF-SLAM against an independent numpy implementation, a closed-form linear-Gaussian
 solution, and the tutorial's convergence properties."""
 
+import functools as ft
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -105,14 +107,29 @@ def test_update_and_augment_equal_numpy_reference(seed, mode, form):
     assert np.linalg.eigvalsh(C).min() > 0
 
 
-@pytest.mark.parametrize("form", ["cholesky", "joseph"])
-@pytest.mark.parametrize("updated", [(), (6,), (0, 3, 5, 9), (1, 2, 4, 7, 8), tuple(range(11))])
+@eqx.filter_jit
+def _update(ekf, state, meas):  # one compile per filter for all cases below
+    return ekf.update(state, NOISE, meas)
+
+
+@pytest.mark.parametrize(
+    "updated, form",
+    [
+        ((), "cholesky"),
+        ((6,), "cholesky"),
+        ((0, 3, 5, 9), "cholesky"),
+        ((1, 2, 4, 7, 8), "cholesky"),
+        (tuple(range(11)), "cholesky"),
+        ((1, 2, 4, 7, 8), "joseph"),
+    ],
+)
 def test_many_slot_update_equals_numpy_reference(updated, form):
     """Eleven observation slots, more than one bucket of `_DOWNDATE_BLOCK`: the updated slots
     are scattered among invalid ones, the update runs on the fewest leading buckets of them
     (sorted first) and must equal the dense batch update over just the updated observations,
     with the joint likelihood and the whitened innovations in observation-slot order; under
-    a named vmap (one bucket for the batch) and an unnamed one each run keeps its own result."""
+    a named vmap (one bucket for the batch) and an unnamed one each run keeps its own result
+    (checked for one case)."""
     from jaxslam.filters._ekf import _DOWNDATE_BLOCK
 
     M, N = 11, 12
@@ -129,7 +146,8 @@ def test_many_slot_update_equals_numpy_reference(updated, form):
     def meas(mask):
         return epoch(np.where(mask[:, None], z, 0.0), mask, np.where(mask, lm_of, -1))
 
-    st, info = ekf.update(state, NOISE, meas(upd))
+    update = ft.partial(_update, ekf, state)
+    st, info = update(meas(upd))
     idx = lm_of[upd]
     xr, Pr = ref.ekf_update(x, P, z[upd], idx, R, batch=True, form=form)
     np.testing.assert_allclose(st.mean, xr, atol=1e-10)
@@ -151,13 +169,15 @@ def test_many_slot_update_equals_numpy_reference(updated, form):
         C = np.asarray(st.cov)
         np.testing.assert_array_equal(C, C.T)
 
+    if updated != (1, 2, 4, 7, 8) or form != "cholesky":
+        return  # the batch checks below once (each vmap is a compile)
     # A batch of this epoch and one with a single updated slot.
     small = np.zeros(M, bool)
     small[updated[:1]] = True
     batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), meas(upd), meas(small))
-    one = ekf.update(state, NOISE, meas(small))
+    one = update(meas(small))
     for axis_name in (js.RUN_AXIS, None):
-        sts, infos = jax.vmap(lambda m: ekf.update(state, NOISE, m), axis_name=axis_name)(batch)
+        sts, infos = eqx.filter_jit(jax.vmap(update, axis_name=axis_name))(batch)
         for r, (s_ref, i_ref) in enumerate([(st, info), one]):
             np.testing.assert_allclose(sts.cov[r], s_ref.cov, rtol=0, atol=1e-12)
             np.testing.assert_allclose(sts.mean[r], s_ref.mean, rtol=0, atol=1e-12)

@@ -480,6 +480,7 @@ def test_replay_of_the_first_seconds_is_the_prefix_of_the_whole_replay(sim_run, 
         log.head(0)
 
 
+@pytest.mark.slow  # 35 s: the default tier keeps the tune-on-a-log check above
 def test_tune_on_a_log_can_hold_a_group_of_sigmas(sim_run, tmp_path):
     """`jaxslam tune LOG --fit-noise control`: only the control sigmas move; the observation
     sigmas are written back as given. `--log-config` starts from another log.json."""
