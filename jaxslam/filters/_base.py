@@ -5,6 +5,7 @@ from __future__ import annotations
 import abc
 
 import equinox as eqx
+import jax
 from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
 from .._solution import RESULTS
@@ -14,6 +15,17 @@ from ..sim import Measurements
 RUN_AXIS = "runs"
 """The axis name of independent runs under ``vmap`` (``jax.vmap(..., axis_name=RUN_AXIS)``):
 filters may take decisions for the whole batch over it, e.g. the `EKFSLAM` leading block."""
+
+
+def batch_max(x: Array) -> Array:
+    """The largest `x` over the batch when running under a ``vmap`` whose axis is named
+    `RUN_AXIS` (``lax.pmax``; sharded over devices, a cross-device max), else `x` itself: a
+    decision (a loop condition, a ``lax.switch`` branch) the whole batch then shares, where a
+    batched one would make JAX evaluate every branch or iterate per run."""
+    try:
+        return jax.lax.pmax(x, RUN_AXIS)
+    except NameError:  # no axis of that name: an unbatched call or an unnamed vmap
+        return x
 
 
 class AbstractFilter(eqx.Module):

@@ -14,7 +14,7 @@ from jaxtyping import Array, PRNGKeyArray, PyTree
 from .._solution import RESULTS
 from ..models import NoiseParams
 from ..sim import Measurements
-from ._base import RUN_AXIS, AbstractFilter
+from ._base import AbstractFilter, batch_max
 
 
 class SaveAt(eqx.Module):
@@ -227,11 +227,8 @@ def _grow(filt, body, state0, xs, length: int, blocks: tuple[int, ...]):
             more = k < length
             if last:
                 return more
-            need = filt.slots_needed(state, at(jnp.minimum(k, length - 1))[0])
-            try:  # one phase for the whole batch when the runs axis is named
-                need = jax.lax.pmax(need, RUN_AXIS)
-            except NameError:
-                pass
+            # one phase for the whole batch when the runs axis is named
+            need = batch_max(filt.slots_needed(state, at(jnp.minimum(k, length - 1))[0]))
             return more & (need <= B)
 
         def epoch(carry, f=f):

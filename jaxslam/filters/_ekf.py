@@ -27,7 +27,7 @@ from ._association import (
     individual_compatibility,
     nearest_neighbour,
 )
-from ._base import RUN_AXIS, AbstractFilter
+from ._base import AbstractFilter, batch_max
 from ._jcbb import jcbb
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -103,11 +103,7 @@ def _solve_leading(L, B, upd):
         return solve_lower(L, B)
     sizes = tuple(range(_DOWNDATE_BLOCK, k, _DOWNDATE_BLOCK)) + (k,)
     need = jnp.sum(upd)
-    branch = jnp.searchsorted(jnp.asarray(sizes), need)
-    try:  # one branch for the whole batch when the runs axis is named
-        branch = jax.lax.pmax(branch, RUN_AXIS)
-    except NameError:
-        pass
+    branch = batch_max(jnp.searchsorted(jnp.asarray(sizes), need))  # one for a named batch
 
     def leading(b):
         def solve(L, B):
