@@ -187,6 +187,44 @@ def _env_int(name: str) -> int | None:
         ) from None
 
 
+def _cpu_devices_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        metavar="N",
+        help="on a CPU, split the runs over N devices, one per core (default: the cores this "
+        "process may use, os.sched_getaffinity; 1 under --distributed; JAX_NUM_CPU_DEVICES or "
+        "XLA_FLAGS=--xla_force_host_platform_device_count, where set, win)",
+    )
+
+
+def _set_cpu_devices(args) -> None:
+    """Give JAX one CPU device per core before it starts, so that the commands that split runs
+    over devices (montecarlo, bench) use every core: XLA runs a CPU device's program on one
+    thread. Only the CLI does this; the library never sets global JAX options. A process
+    whose JAX has already started (the CLI called in-process) keeps its devices."""
+    import jax
+
+    n = args.cpu_devices
+    if n is not None and n < 1:
+        raise SystemExit(f"jaxslam: error: --cpu-devices must be >= 1, got {n}")
+    if n is None:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "JAX_NUM_CPU_DEVICES" in os.environ or "force_host_platform_device_count" in flags:
+            return
+        if getattr(args, "distributed", False) or getattr(args, "coordinator", None):
+            return
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    try:
+        jax.config.update("jax_num_cpu_devices", int(n))
+    except RuntimeError:
+        if args.cpu_devices is not None and len(jax.devices("cpu")) != args.cpu_devices:
+            raise SystemExit(
+                f"jaxslam: error: --cpu-devices {args.cpu_devices}: JAX has already started "
+                f"in this process with {len(jax.devices('cpu'))} CPU device(s)"
+            ) from None
+
+
 def _clear_chunks(folder: str) -> None:
     for name in os.listdir(folder):
         if name == "study.json" or (name.startswith("chunk-") and name.endswith(".npz")):
@@ -261,6 +299,8 @@ def cmd_montecarlo(args) -> int:
         "seed": args.seed,
         "dtype": "float32" if args.float32 else "float64",
         "scenario": scenario.config,
+        "devices": jax.device_count(),
+        "processes": jax.process_count(),
         "filter_noise_std": {
             "control": np.asarray(params.control_std).tolist(),
             "obs": np.asarray(params.obs_std).tolist(),
@@ -311,6 +351,7 @@ def cmd_montecarlo(args) -> int:
         f"inside), RMSE pos {fmt(s['rmse_position'], '.3f')} m, heading "
         f"{fmt(s['rmse_heading'] and math.degrees(s['rmse_heading']), '.3f')} deg, failed "
         f"{s['failed_runs']}; compile {s['compile_seconds']:.1f} s, run {s['run_seconds']:.1f} s "
+        f"on {s['devices']} {jax.devices()[0].platform.upper()} device(s) "
         f"({fmt(s['run_epochs_per_second'], '.0f')} run-epochs/s, {s['resumed_runs']} runs "
         f"resumed). -> {out}/"
     )
@@ -540,8 +581,9 @@ def cmd_bench(args) -> int:
     scenario = _build_scenario(args)
     device = jax.devices()[0]
     print(
-        f"jaxslam {__version__} on {device.platform} ({device.device_kind}), "
-        f"{os.cpu_count()} CPU cores, {'float32' if args.float32 else 'float64'}"
+        f"jaxslam {__version__} on {jax.device_count()} {device.platform} device(s) "
+        f"({device.device_kind}), {os.cpu_count()} CPU cores, "
+        f"{'float32' if args.float32 else 'float64'}"
     )
     mc = []
     for b in args.blocks:
@@ -556,10 +598,13 @@ def cmd_bench(args) -> int:
             f"{r['run_seconds']:>8.2f} {r['run_epochs_per_second']:>13,.0f} {x:>6.2f}"
         )
     rows = []
-    print(f"Capacity scaling ({args.epochs} epochs, vmapped run_filter):")
     print(
-        f"{'capacity':>8} {'n':>5} {'runs':>5} {'compile s':>9} {'run-epochs/s':>13} "
-        f"{'XLA peak MB':>11} {'roofline':>8}"
+        f"Capacity scaling ({args.epochs} epochs, run_filter; each device filters its runs in "
+        "vmapped groups):"
+    )
+    print(
+        f"{'capacity':>8} {'n':>5} {'runs':>5} {'dev':>3} {'group':>5} {'compile s':>9} "
+        f"{'run-epochs/s':>13} {'XLA peak MB':>11} {'roofline':>8}"
     )
     for cap in args.capacity:
         for runs in args.capacity_runs:
@@ -567,8 +612,9 @@ def cmd_bench(args) -> int:
             rows.append(r)
             peak = "-" if r["xla_peak_bytes"] is None else f"{r['xla_peak_bytes'] / 2**20:.1f}"
             print(
-                f"{cap:>8} {r['state_dim']:>5} {runs:>5} {r['compile_seconds']:>9.2f} "
-                f"{r['run_epochs_per_second']:>13,.0f} {peak:>11} {r['roofline_fraction']:>8.0%}"
+                f"{cap:>8} {r['state_dim']:>5} {runs:>5} {r['devices']:>3} {r['group']:>5} "
+                f"{r['compile_seconds']:>9.2f} {r['run_epochs_per_second']:>13,.0f} {peak:>11} "
+                f"{r['roofline_fraction']:>8.0%}"
             )
     dyn = None
     if args.dynamax:
@@ -590,6 +636,7 @@ def cmd_bench(args) -> int:
     out = {
         "jaxslam_version": __version__,
         "device": {"platform": device.platform, "kind": device.device_kind},
+        "devices": jax.device_count(),
         "cpu_count": os.cpu_count(),
         "dtype": "float32" if args.float32 else "float64",
         "scenario": scenario.config,
@@ -666,6 +713,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
     d.add_argument("--num-processes", type=int)
     d.add_argument("--process-id", type=int)
+    _cpu_devices_args(mc)
     mc.set_defaults(func=cmd_montecarlo)
 
     si = sub.add_parser("simulate", help="simulate one run to an .npz")
@@ -755,6 +803,7 @@ def build_parser() -> argparse.ArgumentParser:
         "'jaxslam[bench]')",
     )
     be.add_argument("--out", default="bench_out")
+    _cpu_devices_args(be)
     be.set_defaults(func=cmd_bench)
 
     co = sub.add_parser("convert", help="convert a dataset to the generic log format")
@@ -799,6 +848,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if not getattr(args, "float32", False):
         jax.config.update("jax_enable_x64", True)
+    if hasattr(args, "cpu_devices"):
+        _set_cpu_devices(args)
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError) as e:

@@ -286,11 +286,12 @@ def montecarlo(
     - `key`: PRNG key of the study.
     - `sim_noise`: the true noise of the simulation (default ``scenario.noise()``).
     - `chunk_size`: runs per compiled chunk (default: `default_chunk_size`: a 2 GiB working set,
-      on a CPU filter states of ~4 MiB that stay in cache),
-      rounded up to a multiple of the number of devices.
+      on a CPU filter states of ~4 MiB that stay in cache); a chunk is padded to a multiple of
+      the number of devices, so the chunks, and a study's checkpoints, do not depend on it.
     - `progress`: called as ``progress(done, runs)`` after each chunk.
     - `checkpoint_dir`, `resume`: see above.
-    - `devices`: the devices to shard runs over (default ``jax.local_devices()``).
+    - `devices`: the devices to shard runs over (default ``jax.local_devices()``; at most as
+      many as a chunk has runs).
     """
     if int(runs) != runs or runs < 1:
         raise ValueError(f"montecarlo: runs must be a positive integer, got {runs!r}")
@@ -304,7 +305,9 @@ def montecarlo(
     if int(chunk_size) != chunk_size or chunk_size < 1:
         raise ValueError(f"montecarlo: chunk_size must be a positive integer, got {chunk_size!r}")
     chunk_size = int(min(chunk_size, runs))
-    chunk_size = -(-chunk_size // ndev) * ndev  # a multiple of the device count
+    if chunk_size < ndev:  # no device idle on padding
+        devices, ndev = devices[:chunk_size], chunk_size
+    batch = -(-chunk_size // ndev) * ndev  # runs of a compiled call: a multiple of the devices
     filt_dyn, filt_static = eqx.partition(filt, eqx.is_array)
     scn_dyn, scn_static = eqx.partition(scenario, eqx.is_array)
     keys = jr.split(key, runs)
@@ -333,7 +336,7 @@ def montecarlo(
     compiled = None
     if todo:
         t0 = time.perf_counter()
-        compiled = _compile(fn.lower(dyn, keys[:chunk_size]))
+        compiled = _compile(fn.lower(dyn, _pad_runs(keys[:chunk_size], batch)))
         compile_seconds = time.perf_counter() - t0
 
     acc = _Accumulator(runs, scenario.num_epochs)
@@ -344,10 +347,7 @@ def montecarlo(
         if store is not None and store.has(start, stop):
             chunk = store.load(start, stop)
         else:
-            k = keys[start:stop]
-            if stop - start < chunk_size:  # pad the last chunk: same shapes, no recompilation
-                pad = jnp.broadcast_to(k[:1], (chunk_size - (stop - start),) + k.shape[1:])
-                k = jnp.concatenate([k, pad])
+            k = _pad_runs(keys[start:stop], batch)  # same shapes: no recompilation
             m, ex = compiled(dyn, jax.device_put(k, run_sharding))
             m = jax.tree.map(lambda a: np.asarray(a)[: stop - start], m)
             ex = jax.tree.map(np.asarray, ex) if start == 0 else None
@@ -389,6 +389,14 @@ _RUN_DTYPES = {
     "assoc_discarded": np.int64,
     "landmarks": np.int64,
 }
+
+
+def _pad_runs(keys: PRNGKeyArray, size: int) -> PRNGKeyArray:
+    """`keys` padded to `size` runs with copies of its first (whose results are dropped)."""
+    if len(keys) == size:
+        return keys
+    pad = jnp.broadcast_to(keys[:1], (size - len(keys),) + keys.shape[1:])
+    return jnp.concatenate([keys, pad])
 
 
 def multihost_utils_allgather(x):

@@ -26,8 +26,8 @@ def small_config(tmp_path):
     return path, js.Scenario.from_dict(cfg)
 
 
-def cli(*args, env=None, **kw):
-    e = dict(os.environ)
+def cli(*args, env=None, env_replace=None, **kw):
+    e = dict(os.environ if env_replace is None else env_replace)
     e.update(env or {})
     return subprocess.run(
         [sys.executable, "-m", "jaxslam", *map(str, args)],
@@ -96,6 +96,67 @@ print("ok", c.summary()["anees_pose"], c.per_run["ate"].tolist())
     anees, ate = line.split(" ", 2)[1:]
     assert np.isclose(float(anees), ref.summary()["anees_pose"], rtol=1e-10)
     np.testing.assert_allclose(json.loads(ate), ref.per_run["ate"], rtol=1e-10)
+
+
+@pytest.mark.slow
+def test_bench_capacity_row_splits_runs_over_devices_in_groups(tmp_path):
+    """`bench.capacity_row` shares the runs over the devices that divide them, each device
+    filtering whole vmapped groups (its share padded with copies of run 0): what it computes
+    is what one vmapped batch on one device computes."""
+    cfg, _ = small_config(tmp_path)
+    line = on_four_devices(
+        cfg,
+        """
+from jaxslam import bench
+rows = [
+    bench.capacity_row(scn, 8, 9, 5, group=2),
+    bench.capacity_row(scn, 8, 9, 5, group=9, devices=jax.local_devices()[:1]),
+]
+keys = ("devices", "group", "padded_runs", "landmarks_mapped_mean", "final_pose_mean")
+print(json.dumps([{k: r[k] for k in keys} for r in rows]))
+""",
+    )
+    a, b = json.loads(line)
+    # 3 of the 4 devices divide 9 runs; a share of 3 runs is 2 groups of 2, 1 of them padding.
+    assert (a["devices"], a["group"], a["padded_runs"]) == (3, 2, 3)
+    assert (b["devices"], b["group"], b["padded_runs"]) == (1, 9, 0)
+    assert a["landmarks_mapped_mean"] == b["landmarks_mapped_mean"] > 0
+    np.testing.assert_allclose(a["final_pose_mean"], b["final_pose_mean"], rtol=1e-12)
+
+
+def test_cli_splits_runs_over_the_cores_and_resumes_on_another_count(tmp_path):
+    """The CLI gives JAX one CPU device per core (``--cpu-devices``; default the cores this
+    process may use); the chunks of a study do not depend on the device count, so a study
+    checkpointed on one device resumes on several to the same result."""
+    cfg, _ = small_config(tmp_path)
+    out = tmp_path / "mc"
+    common = ("montecarlo", "--config", cfg, "--runs", 5, "--chunk-size", 2, "--quiet")
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
+    r = cli(*common, "--cpu-devices", 1, "--out", out, env_replace=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    first = json.loads((out / "summary.json").read_text())
+    assert first["devices"] == 1 and first["resumed_runs"] == 0
+    (out / "chunks" / "chunk-00000002-00000004.npz").unlink()
+    r = cli(*common, "--cpu-devices", 3, "--resume", "--out", out, env_replace=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    again = json.loads((out / "summary.json").read_text())
+    assert again["devices"] == 3 and again["resumed_runs"] == 3
+    for k in ("anees_pose", "rmse_position", "ate", "nis_mean"):
+        np.testing.assert_allclose(again[k], first[k], rtol=1e-12, err_msg=k)
+    # Without the flag: one device per core this process may use, unless JAX's own are set.
+    code = (
+        "import sys, jax; from jaxslam.cli import build_parser, _set_cpu_devices; "
+        "_set_cpu_devices(build_parser().parse_args(sys.argv[1:])); print(jax.device_count())"
+    )
+    for extra, want in (({}, len(os.sched_getaffinity(0))), ({"JAX_NUM_CPU_DEVICES": "3"}, 3)):
+        r = subprocess.run(
+            [sys.executable, "-c", code, "montecarlo"],
+            capture_output=True,
+            text=True,
+            env={**env, **extra},
+            timeout=120,
+        )
+        assert r.returncode == 0 and int(r.stdout.split()[-1]) == want, r.stderr[-3000:]
 
 
 def _free_port():
