@@ -25,6 +25,8 @@ import pathlib
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# One CPU device per core this process may use (as the CLI does): studies shard runs over them.
+jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
 
 import jaxslam as js  # noqa: E402
 

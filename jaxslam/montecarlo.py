@@ -165,15 +165,19 @@ def run_metrics(filt: AbstractFilter, trace, data, scenario: Scenario) -> dict[s
     return out
 
 
-def _chunk_fn(filt_static, scn_static, sim_noise, dyn, keys):
+def _simulate_chunk(scn_static, sim_noise, scn_dyn, keys):
+    scenario = eqx.combine(scn_dyn, scn_static)
+    return jax.vmap(lambda key: simulate(jr.split(key)[0], scenario, sim_noise))(keys)
+
+
+def _filter_chunk(filt_static, scn_static, dyn, keys, data):
     filt_dyn, params, scn_dyn = dyn
     filt = eqx.combine(filt_dyn, filt_static)
     scenario = eqx.combine(scn_dyn, scn_static)
     pose0 = jnp.asarray(scenario.params["start_pose"], dtype=scenario.course_poses.dtype)
 
-    def one(key):
-        k_sim, k_filt = jr.split(key)
-        data = simulate(k_sim, scenario, sim_noise)
+    def one(key, data):
+        k_filt = jr.split(key)[1]  # [0] simulated the run
         trace = run_filter(
             filt,
             params,
@@ -196,8 +200,15 @@ def _chunk_fn(filt_static, scn_static, sim_noise, dyn, keys):
         }
         return m, example
 
-    m, ex = jax.vmap(one, axis_name=RUN_AXIS)(keys)
+    m, ex = jax.vmap(one, axis_name=RUN_AXIS)(keys, data)
     return m, jax.tree.map(lambda a: a[0], ex)
+
+
+# The simulator's cost is random-number generation, whose code LLVM spends ~2 s optimising at
+# XLA's default level for no gain: at level 1 the embedded scenario's simulator compiles in
+# 1.4 s instead of 3.3 s and gives the same bits in the same time. The filter keeps the
+# default (level 1 does not compile it faster and runs it ~2 % slower).
+_SIMULATOR_OPTIONS = {"xla_backend_optimization_level": 1}
 
 
 # Compiled chunk functions of this process, keyed by their lowered program (which holds every
@@ -206,14 +217,15 @@ _COMPILED: dict[str, Any] = {}
 _COMPILED_MAX = 8
 
 
-def _compile(lowered):
-    """``lowered.compile()``, reusing the executable of an identical program compiled earlier
-    in this process (a repeated study costs its lowering, not XLA's compilation)."""
-    key = hashlib.sha256(lowered.as_text().encode()).hexdigest()
+def _compile(lowered, options: dict[str, Any] | None = None):
+    """``lowered.compile(options)``, reusing the executable of an identical program compiled
+    earlier in this process (a repeated study costs its lowering, not XLA's compilation)."""
+    text = lowered.as_text() + repr(sorted((options or {}).items()))
+    key = hashlib.sha256(text.encode()).hexdigest()
     if key in _COMPILED:
         _COMPILED[key] = _COMPILED.pop(key)  # most recently used
         return _COMPILED[key]
-    compiled = lowered.compile()
+    compiled = lowered.compile(compiler_options=options)
     _COMPILED[key] = compiled
     while len(_COMPILED) > _COMPILED_MAX:
         del _COMPILED[next(iter(_COMPILED))]
@@ -261,8 +273,9 @@ def montecarlo(
 ) -> MonteCarloResult:
     """Run a Monte Carlo study: ``runs`` independent simulations of `scenario`, each filtered.
 
-    Simulation, filtering and the per-run metrics are one compiled, vmapped function, applied
-    to chunks of `chunk_size` runs so that memory stays bounded; run ``i`` uses
+    Simulation, and filtering with the per-run metrics, are two compiled, vmapped functions
+    (the simulated runs stay on their devices), applied to chunks of `chunk_size` runs so that
+    memory stays bounded; run ``i`` uses
     ``jax.random.split(key, runs)[i]`` whatever the chunking, so results do not depend on it.
     Runs whose filter failed (non-finite values, capacity exceeded, ...) are flagged in
     ``per_run["failed"]`` and excluded from the averages.
@@ -328,15 +341,25 @@ def montecarlo(
     mesh = jax.sharding.Mesh(np.asarray(devices), ("runs",))
     run_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    fn = jax.jit(
-        lambda dyn, keys: _chunk_fn(filt_static, scn_static, sim_noise, dyn, keys),
+    # Two programs per chunk, the simulator's and the filter's (with the metrics), so that each
+    # is compiled with the options that suit it; the simulated runs stay on their devices.
+    sim_fn = jax.jit(
+        lambda scn_dyn, keys: _simulate_chunk(scn_static, sim_noise, scn_dyn, keys),
         in_shardings=(replicated, run_sharding),
+        out_shardings=run_sharding,
+    )
+    filter_fn = jax.jit(
+        lambda dyn, keys, data: _filter_chunk(filt_static, scn_static, dyn, keys, data),
+        in_shardings=(replicated, run_sharding, run_sharding),
     )
     compile_seconds = 0.0
-    compiled = None
     if todo:
         t0 = time.perf_counter()
-        compiled = _compile(fn.lower(dyn, _pad_runs(keys[:chunk_size], batch)))
+        k = jax.device_put(_pad_runs(keys[:chunk_size], batch), run_sharding)
+        sim_lowered = sim_fn.lower(scn_dyn, k)
+        filter_lowered = filter_fn.lower(dyn, k, sim_lowered.out_info)
+        simulate_chunk = _compile(sim_lowered, _SIMULATOR_OPTIONS)
+        filter_chunk = _compile(filter_lowered)
         compile_seconds = time.perf_counter() - t0
 
     acc = _Accumulator(runs, scenario.num_epochs)
@@ -348,7 +371,8 @@ def montecarlo(
             chunk = store.load(start, stop)
         else:
             k = _pad_runs(keys[start:stop], batch)  # same shapes: no recompilation
-            m, ex = compiled(dyn, jax.device_put(k, run_sharding))
+            k = jax.device_put(k, run_sharding)
+            m, ex = filter_chunk(dyn, k, simulate_chunk(scn_dyn, k))
             m = jax.tree.map(lambda a: np.asarray(a)[: stop - start], m)
             ex = jax.tree.map(np.asarray, ex) if start == 0 else None
             chunk = _reduce_chunk(m, ex)

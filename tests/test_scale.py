@@ -63,6 +63,7 @@ scn = js.Scenario.from_dict(json.load(open({str(cfg)!r})))
     return out.stdout.strip().splitlines()[-1]
 
 
+@pytest.mark.slow  # the default tier's CLI test below checks a sharded chunk too
 def test_sharded_over_devices_equals_unsharded(tmp_path):
     cfg, scn = small_config(tmp_path)
     line = on_four_devices(
@@ -319,8 +320,9 @@ def test_a_repeated_study_reuses_its_compiled_program(tmp_path):
     c_fresh = run(params=other, seed=1)
     np.testing.assert_array_equal(c.anees_pose, c_fresh.anees_pose)
     assert not np.array_equal(c.anees_pose, a.anees_pose)
+    assert len(mc._COMPILED) == 2  # the simulator's program and the filter's
     d = run(sim_noise=other)
-    assert len(mc._COMPILED) == 2  # the simulator's noise changed the program
+    assert len(mc._COMPILED) == 3  # the simulator's noise changed its program only
     assert not np.array_equal(d.anees_pose, a.anees_pose)
 
 
