@@ -135,6 +135,8 @@ def capacity_row(
     noise = scenario.noise()
     keys = jr.split(jr.key(0), runs)
     data = jax.vmap(simulate, (0, None))(keys, scenario)
+    if group is not None and (int(group) != group or group < 1):
+        raise ValueError(f"capacity_row: group must be a positive integer, got {group!r}")
     sharding = _run_sharding(runs, devices)
     ndev = sharding.mesh.size
     share = runs // ndev

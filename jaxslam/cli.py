@@ -299,7 +299,6 @@ def cmd_montecarlo(args) -> int:
         "seed": args.seed,
         "dtype": "float32" if args.float32 else "float64",
         "scenario": scenario.config,
-        "devices": jax.device_count(),
         "processes": jax.process_count(),
         "filter_noise_std": {
             "control": np.asarray(params.control_std).tolist(),

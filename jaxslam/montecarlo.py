@@ -41,7 +41,8 @@ class MonteCarloResult:
       ``landmarks``;
     - `example`: run 0's estimated path ``pose (K, 3)``, ``pose_cov``, the true path ``truth``
       and its final map ``map_mean``, ``map_cov``, ``map_active``, ``map_ids``;
-    - `compile_seconds`, `run_seconds`.
+    - `compile_seconds`, `run_seconds`; `devices`: the devices each process sharded a
+      chunk's runs over.
     """
 
     runs: int
@@ -56,6 +57,7 @@ class MonteCarloResult:
     compile_seconds: float
     run_seconds: float
     computed_runs: int  # runs computed in this call (the rest were resumed from checkpoints)
+    devices: int = 1
 
     @property
     def epochs(self) -> int:
@@ -97,6 +99,7 @@ class MonteCarloResult:
             if self.computed_runs and self.run_seconds > 0
             else float("nan"),
             "resumed_runs": self.runs - self.computed_runs,
+            "devices": self.devices,
             "anees_pose": float(np.nanmean(self.anees_pose)),
             "anees_position": float(np.nanmean(self.anees_position)),
             "nees_band": list(band),
@@ -388,7 +391,7 @@ def montecarlo(
         acc.allgather()
     if nproc > 1:
         computed = int(np.sum(multihost_utils_allgather(np.asarray(computed))))
-    return acc.result(scenario, compile_seconds, run_seconds, computed)
+    return acc.result(scenario, compile_seconds, run_seconds, computed, ndev)
 
 
 _PER_RUN = (
@@ -549,7 +552,7 @@ class _Accumulator:
         }
         self.count = int(round(float(g["good"].sum())))
 
-    def result(self, scenario, compile_seconds, run_seconds, computed) -> MonteCarloResult:
+    def result(self, scenario, compile_seconds, run_seconds, computed, devices) -> MonteCarloResult:
         n = self.count
         K = self.epochs
 
@@ -572,4 +575,5 @@ class _Accumulator:
             compile_seconds=compile_seconds,
             run_seconds=run_seconds,
             computed_runs=computed,
+            devices=devices,
         )

@@ -131,13 +131,13 @@ def test_cli_splits_runs_over_the_cores_and_resumes_on_another_count(tmp_path):
     checkpointed on one device resumes on several to the same result."""
     cfg, _ = small_config(tmp_path)
     out = tmp_path / "mc"
-    common = ("montecarlo", "--config", cfg, "--runs", 5, "--chunk-size", 2, "--quiet")
+    common = ("montecarlo", "--config", cfg, "--runs", 5, "--chunk-size", 3, "--quiet")
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
     r = cli(*common, "--cpu-devices", 1, "--out", out, env_replace=env)
     assert r.returncode == 0, r.stderr[-3000:]
     first = json.loads((out / "summary.json").read_text())
     assert first["devices"] == 1 and first["resumed_runs"] == 0
-    (out / "chunks" / "chunk-00000002-00000004.npz").unlink()
+    (out / "chunks" / "chunk-00000003-00000005.npz").unlink()  # 2 runs, padded to 3
     r = cli(*common, "--cpu-devices", 3, "--resume", "--out", out, env_replace=env)
     assert r.returncode == 0, r.stderr[-3000:]
     again = json.loads((out / "summary.json").read_text())
