@@ -26,7 +26,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 # One CPU device per core this process may use (as the CLI does): studies shard runs over them.
-jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
+CORES = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else range(os.cpu_count())
+jax.config.update("jax_num_cpu_devices", len(CORES))
 
 import jaxslam as js  # noqa: E402
 

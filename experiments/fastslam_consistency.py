@@ -22,7 +22,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 # One CPU device per core this process may use (as the CLI does): studies shard runs over them.
-jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
+CORES = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else range(os.cpu_count())
+jax.config.update("jax_num_cpu_devices", len(CORES))
 
 import jax.random as jr  # noqa: E402
 import matplotlib  # noqa: E402
