@@ -29,6 +29,7 @@ parameters does not flip a decision).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import time
@@ -46,6 +47,7 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, PyTree
 from . import metrics
 from .filters import EKFSLAM, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import AbstractMotionModel, AbstractObservationModel, NoiseParams
+from .montecarlo import _SIMULATOR_OPTIONS
 from .sim import Measurements, Scenario, SimData, simulate
 
 # Offset per observation row (one diagonal element of chol(S)) that keeps the log-determinant
@@ -814,7 +816,9 @@ def fit(
 # -- simulation with biases, evaluation, the CLI job ----------------------------------------------
 
 
-@eqx.filter_jit
+# Compiled as `jaxslam.montecarlo` compiles its simulator (XLA level 1: the same bits, ~2 s
+# less compilation).
+@functools.partial(eqx.filter_jit, compiler_options=_SIMULATOR_OPTIONS)
 def _simulate_runs(keys, scenario, noise, steering_bias, range_bias):
     data = jax.vmap(simulate, (0, None, None))(keys, scenario, noise)
     m = data.measurements
