@@ -60,7 +60,8 @@ def _best_of(fn, *args, repeat: int = 3) -> float:
 
 def _run_sharding(runs: int, devices: Sequence | None) -> jax.sharding.NamedSharding:
     """The leading (run) axis split over the most of `devices` (default: all local devices)
-    that divide `runs` evenly, as `jaxslam.montecarlo` lays a study's runs."""
+    that divide `runs` evenly (`jaxslam.montecarlo` instead pads a chunk to a multiple of its
+    devices)."""
     devices = list(jax.local_devices() if devices is None else devices)
     ndev = max(d for d in range(1, len(devices) + 1) if runs % d == 0)
     mesh = jax.sharding.Mesh(np.asarray(devices[:ndev]), ("runs",))

@@ -23,6 +23,7 @@ from ._solution import RESULTS, result_name
 from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import NoiseParams
 from .sim import Scenario, simulate
+from .sim._simulate import SIMULATOR_COMPILER_OPTIONS
 
 # Per-epoch diagnostics that particle filters report in their info, averaged over runs if present.
 _PARTICLE_SERIES = ("neff", "resampled", "distinct_ancestors")
@@ -207,13 +208,6 @@ def _filter_chunk(filt_static, scn_static, dyn, keys, data):
     return m, jax.tree.map(lambda a: a[0], ex)
 
 
-# The simulator's cost is random-number generation, whose code LLVM spends ~2 s optimising at
-# XLA's default level for no gain: at level 1 the embedded scenario's simulator compiles in
-# 1.4 s instead of 3.3 s and gives the same bits in the same time. The filter keeps the
-# default (level 1 does not compile it faster and runs it ~2 % slower).
-_SIMULATOR_OPTIONS = {"xla_backend_optimization_level": 1}
-
-
 # Compiled chunk functions of this process, keyed by their lowered program (which holds every
 # static choice and constant, so equal text is the same computation), most recent last.
 _COMPILED: dict[str, Any] = {}
@@ -361,7 +355,7 @@ def montecarlo(
         k = jax.device_put(_pad_runs(keys[:chunk_size], batch), run_sharding)
         sim_lowered = sim_fn.lower(scn_dyn, k)
         filter_lowered = filter_fn.lower(dyn, k, sim_lowered.out_info)
-        simulate_chunk = _compile(sim_lowered, _SIMULATOR_OPTIONS)
+        simulate_chunk = _compile(sim_lowered, SIMULATOR_COMPILER_OPTIONS)
         filter_chunk = _compile(filter_lowered)
         compile_seconds = time.perf_counter() - t0
 

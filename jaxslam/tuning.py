@@ -47,8 +47,8 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, PyTree
 from . import metrics
 from .filters import EKFSLAM, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import AbstractMotionModel, AbstractObservationModel, NoiseParams
-from .montecarlo import _SIMULATOR_OPTIONS
 from .sim import Measurements, Scenario, SimData, simulate
+from .sim._simulate import SIMULATOR_COMPILER_OPTIONS
 
 # Offset per observation row (one diagonal element of chol(S)) that keeps the log-determinant
 # residual of `innovation_residuals` real: valid while every diagonal of chol(S) exceeds e^-30.
@@ -816,9 +816,7 @@ def fit(
 # -- simulation with biases, evaluation, the CLI job ----------------------------------------------
 
 
-# Compiled as `jaxslam.montecarlo` compiles its simulator (XLA level 1: the same bits, ~2 s
-# less compilation).
-@functools.partial(eqx.filter_jit, compiler_options=_SIMULATOR_OPTIONS)
+@functools.partial(eqx.filter_jit, compiler_options=SIMULATOR_COMPILER_OPTIONS)
 def _simulate_runs(keys, scenario, noise, steering_bias, range_bias):
     data = jax.vmap(simulate, (0, None, None))(keys, scenario, noise)
     m = data.measurements
