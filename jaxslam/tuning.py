@@ -82,6 +82,10 @@ class SteeringBias(AbstractMotionModel):
         self.model = model
         self.bias = jnp.asarray(bias, dtype=float)
 
+    @property
+    def rigid(self) -> bool:  # type: ignore[override]
+        return self.model.rigid  # a shifted control moves the vehicle as the model does
+
     def _correct(self, control):
         return control.at[1].add(-self.bias.astype(control.dtype))
 

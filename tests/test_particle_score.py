@@ -60,6 +60,7 @@ def _rel_errors(K, seeds, **kw):
     return np.array(errs)
 
 
+@pytest.mark.slow  # ~50 s: the slow tier (CI runs it) keeps the default tier under 13 min
 def test_stop_gradient_score_matches_the_kalman_score_and_the_detached_one_does_not():
     """40 epochs, resampling at every one: the stop-gradient particle score is within 20 % of
     the exact score (median over 10 seeds; measured 2-5 %), while dropping the weights'

@@ -20,6 +20,8 @@ import pytest
 from linear_models import Relative, Translate, linear_problem
 
 import jaxslam as js
+from jaxslam.models._acfr import WhiteControlNoise
+from jaxslam.tuning import SteeringBias
 
 DT = 0.025
 LANDMARKS = np.array([[10.0, 5.0], [15.0, -8.0], [-5.0, 12.0], [20.0, 10.0], [3.0, -14.0]])
@@ -225,12 +227,64 @@ def test_two_point_transition_jacobian_is_F_x_for_every_model():
         (js.Bicycle(2.5), jnp.array([3.0, 0.2])),
         (js.Unicycle(), jnp.array([2.0, 0.3])),
         (js.AcfrUte(), jnp.array([3.0, 0.15])),
+        (SteeringBias(js.Bicycle(2.5), 0.03), jnp.array([3.0, 0.2])),
+        (WhiteControlNoise(js.AcfrUte(), 0.025), jnp.array([3.0, 0.15])),
     ]
-    for m, u in models:
+    for m, u in models:  # what `rigid = True` promises (the EKF's closed-form prediction)
+        assert m.rigid, type(m).__name__
         Fx, _ = m.jacobians(pose, u, 0.1)
         two = m.transition_jacobian(pose, m(pose, u, 0.1))
         np.testing.assert_allclose(two, Fx, atol=1e-12, err_msg=type(m).__name__)
         np.testing.assert_allclose(two, jax.jacfwd(m.__call__)(pose, u, 0.1), atol=1e-12)
+
+
+@pytest.mark.parametrize("variant", ["standard", "fej", "ideal"])
+def test_closed_form_prediction_is_the_step_recursion(variant):
+    """`EKFSLAM._propagate` (rigid models: the epoch's steps composed in closed form) against
+    `_propagate_steps` (one step at a time, any model), along a run of uneven steps and for
+    the wrapped models tuning and the Victoria Park replay use; the epoch's covariance and its
+    gradient w.r.t. the control noise and a model parameter."""
+    motion, sensor, meas, truth, noise = _problem(seed=3, K=6, S=5)
+    dts = jnp.asarray(np.random.default_rng(0).uniform(0.0, 2 * DT, meas.dt.shape))
+    meas = eqx.tree_at(lambda m: m.dt, meas, dts.at[2, 1].set(0.0))
+    truth = js.IdealTruth(  # the true poses the uneven steps connect (ideal's Jacobians)
+        np.concatenate([truth.poses[:1], truth.poses[1:] + 0.01]), truth.landmarks
+    )
+    P0 = np.diag([0.05, 0.05, math.radians(2.0)]) ** 2
+
+    @eqx.filter_jit
+    def both(filt, state, e):
+        a = filt._propagate(state, noise.Q, e.controls, e.dt)
+        b = filt._propagate_steps(state, noise.Q, e.controls, e.dt)
+        state = filt.predict(state, noise, e.controls, e.dt)
+        # as an update would: the estimate moves off the pose's first estimate (FEJ's point)
+        return a, b, eqx.tree_at(lambda s: s.mean, state, state.mean.at[:3].add(0.02))
+
+    for model in [motion, SteeringBias(motion, 0.02), WhiteControlNoise(js.AcfrUte(), DT)]:
+        filt = _filter(model, sensor, truth, variant)
+        state = filt.init(noise, truth.poses[0], P0)
+        for k in range(4):
+            e = _epoch(meas, k)
+            ((x1, P1, F1), l1), ((x2, P2, F2), l2), state = both(filt, state, e)
+            np.testing.assert_allclose(x1, x2, rtol=1e-13, atol=1e-13)
+            np.testing.assert_allclose(P1, P2, rtol=1e-11, atol=1e-16)
+            np.testing.assert_allclose(F1, F2, rtol=1e-12, atol=1e-14)
+            if l1 is not None:
+                np.testing.assert_allclose(l1.pose, l2.pose, rtol=1e-13)
+                assert int(l1.step) == int(l2.step) == (k + 1) * 5
+
+    def pvv(q, wheelbase, propagate):  # the last state, through the bicycle's parameter
+        m = eqx.tree_at(lambda m: m.wheelbase, motion, wheelbase)
+        f = _filter(SteeringBias(m, 0.02), sensor, truth, variant)
+        (_, P, _), _ = getattr(f, propagate)(state, q, e.controls, e.dt)
+        return jnp.sum(P * jnp.arange(1.0, 10.0).reshape(3, 3))
+
+    grad = jax.jit(jax.grad(pvv, argnums=(0, 1)), static_argnums=2)
+    g1 = grad(noise.Q, jnp.asarray(4.0), "_propagate")
+    g2 = grad(noise.Q, jnp.asarray(4.0), "_propagate_steps")
+    for a, b in zip(g1, g2):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+    assert not Translate().rigid  # a model that does not say so keeps the step recursion
 
 
 @pytest.mark.slow

@@ -64,7 +64,8 @@ def _outer_downdate(P, Wt):
 @_outer_downdate.defjvp
 def _outer_downdate_jvp(primals, tangents):
     (P, Wt), (dP, dWt) = primals, tangents
-    return _outer_downdate(P, Wt), dP - (dWt.T @ Wt + Wt.T @ dWt)
+    X = dWt.T @ Wt
+    return _outer_downdate(P, Wt), dP - (X + X.T)
 
 
 def _downdate(P, Wt, upd):
@@ -418,7 +419,11 @@ class EKFSLAM(AbstractFilter):
         (xv, Pvv, Phi), lin = self._propagate(state, Q, controls, dt)
         Pvm = Phi @ P[:3, 3:]  # the S steps folded into one O(n) update of the cross-covariance
         top = jnp.concatenate([symmetrize(Pvv), Pvm], axis=1)  # rows 0-2 of the new P
-        P = P.at[:3, :].set(top).at[:, :3].set(top.T)
+        P = P.at[:3, :].set(top)
+        # The columns from the updated rows, not from `top`: XLA fuses `top`'s computation into
+        # its consumers, and a second one would read the old P after the first set had updated
+        # it in place, i.e. copy P every epoch.
+        P = P.at[:, :3].set(P[:3, :].T)
         bad = ~jnp.all(jnp.isfinite(controls)) | ~jnp.all(jnp.isfinite(dt)) | jnp.any(dt < 0)
         return eqx.tree_at(
             lambda s: (s.mean, s.cov, s.bad_data, s.lin),
@@ -436,8 +441,54 @@ class EKFSLAM(AbstractFilter):
         return Phi
 
     def _propagate(self, state, Q, controls, dt):
-        """Scan the epoch's steps: the new pose, ``P_vv``, the composed ``Phi`` and the new
-        linearisation points."""
+        """The epoch's new pose, ``P_vv``, composed ``Phi`` and new linearisation points.
+
+        For a rigid motion model (`AbstractMotionModel.rigid`) every step's transition is
+        ``rigid_jacobian(a_s, a_{s+1})`` between consecutive linearisation poses ``a`` (the
+        estimates, the first estimates or the truth), and a product of such matrices is
+        ``rigid_jacobian`` of its end points. So the epoch is written in closed form, all
+        steps at once: ``Phi = rigid_jacobian(a_0, a_S)`` and ``P_vv = Phi P_vv Phi^T +
+        sum_s B_s Q B_s^T`` with ``B_s = rigid_jacobian(a_{s+1}, a_S) F_u,s``. Only the poses
+        are a chain (a scan of the model); a chain of 3x3 covariance products costs a few
+        dozen small kernels per step in reverse mode. Other models take `_propagate_steps`,
+        the step-by-step recursion (the reference the closed form is tested against).
+        """
+        motion = self.motion
+        if not motion.rigid:
+            return self._propagate_steps(state, Q, controls, dt)
+        lin = state.lin
+        S = dt.shape[0]
+
+        def step(xv, inp):
+            xn = motion(xv, *inp)
+            return xn, xn
+
+        x0 = state.mean[:3]
+        xv, after = jax.lax.scan(step, x0, (controls, dt))  # x_1..x_S
+        if self.linearization == "ideal":  # the true poses the steps connect
+            a = jax.lax.dynamic_slice_in_dim(self.truth.poses, lin.step, S + 1)
+            at, first, later = a[:-1], a[0], a[1:]
+        else:  # F_u at the estimates; F_x from the (first) estimate of each pose to the next
+            at = jnp.concatenate([x0[None], after[:-1]])
+            first = x0 if lin is None else lin.pose
+            later = after
+        _, Fu = jax.vmap(motion.jacobians)(at, controls, dt)  # (S, 3, c)
+        d = later[-1, :2] - later[:, :2]  # a_S - a_{s+1}, (S, 2)
+        B = jnp.stack(  # rigid_jacobian(a_{s+1}, a_S) F_u,s
+            [Fu[:, 0] - d[:, 1, None] * Fu[:, 2], Fu[:, 1] + d[:, 0, None] * Fu[:, 2], Fu[:, 2]],
+            axis=1,
+        )
+        BQ = _matmul3(B, Q)
+        noise = jnp.sum(BQ[:, :, None, :] * B[:, None, :, :], axis=(0, 3))
+        Phi = rigid_jacobian(first, later[-1])
+        Pvv = _matmul3(_matmul3(Phi, state.cov[:3, :3]), Phi.T) + noise
+        if lin is not None:  # x_{k+1|k} is the first estimate of the new pose
+            lin = Linearization(pose=xv, landmarks=lin.landmarks, step=lin.step + S)
+        return (xv, Pvv, Phi), lin
+
+    def _propagate_steps(self, state, Q, controls, dt):
+        """`_propagate` for any motion model: a scan of the epoch's steps, composing ``P_vv``
+        and ``Phi`` one step at a time."""
         motion = self.motion
         variant = self.linearization
         lin = state.lin

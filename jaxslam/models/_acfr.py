@@ -40,6 +40,7 @@ class AcfrUte(AbstractMotionModel):
     a: Float[Array, ""]
     b: Float[Array, ""]
     control_dim: ClassVar[int] = 2
+    rigid: ClassVar[bool] = True
 
     def __init__(
         self, L: ArrayLike = 2.83, H: ArrayLike = 0.76, a: ArrayLike = 0.95, b: ArrayLike = 0.5
@@ -139,6 +140,10 @@ class WhiteControlNoise(AbstractMotionModel):
     @property
     def control_dim(self) -> int:  # type: ignore[override]
         return self.model.control_dim
+
+    @property
+    def rigid(self) -> bool:  # type: ignore[override]
+        return self.model.rigid  # F_u is rescaled, F_x and the poses are the model's
 
     def noise_scale(self, dt: Float[Array, ""]) -> Float[Array, ""]:
         """``sqrt(nominal_dt / dt)``, the factor on the control sigmas for a step of ``dt``

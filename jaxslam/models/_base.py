@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -15,9 +16,16 @@ class AbstractMotionModel(eqx.Module):
 
     Concrete models implement ``__call__``; they may override ``jacobians`` with a closed form
     (which the test suite checks against ``jax.jacfwd``).
+
+    A model that moves the vehicle rigidly in its own frame (every planar vehicle model: see
+    `transition_jacobian`) sets ``rigid = True``: its ``F_x`` is then
+    ``rigid_jacobian(pose, next_pose)``, and `jaxslam.EKFSLAM` composes a whole epoch's steps in
+    closed form instead of one 3x3 product at a time (the same numbers, far fewer kernels
+    in reverse mode). The default, ``False``, is always correct.
     """
 
     control_dim: eqx.AbstractClassVar[int]
+    rigid: ClassVar[bool] = False
 
     @abc.abstractmethod
     def __call__(

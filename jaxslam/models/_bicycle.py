@@ -17,6 +17,7 @@ class Bicycle(AbstractMotionModel):
 
     wheelbase: Float[Array, ""]
     control_dim: ClassVar[int] = 2
+    rigid: ClassVar[bool] = True
 
     def __init__(self, wheelbase: ArrayLike = 4.0):
         """**Arguments:** `wheelbase`: distance between the axles in metres (> 0)."""

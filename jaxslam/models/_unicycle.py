@@ -13,6 +13,7 @@ class Unicycle(AbstractMotionModel):
     ``phi += omega dt``."""
 
     control_dim: ClassVar[int] = 2
+    rigid: ClassVar[bool] = True
 
     def __call__(self, pose, control, dt):
         v, w = control[0], control[1]
