@@ -12,6 +12,13 @@ def wrap_angle(a: ArrayLike) -> Array:
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
+def wrap_if_needed(a: Array) -> Array:
+    """`wrap_angle`, but the identity (bit for bit) on angles already in [-pi, pi), so a
+    zero-length step leaves a heading exactly unchanged."""
+    inside = (a >= -jnp.pi) & (a < jnp.pi)
+    return jnp.where(inside, a, wrap_angle(a))
+
+
 def symmetrize(P: Array) -> Array:
     """Return (P + P^T) / 2 over the last two axes."""
     return 0.5 * (P + jnp.swapaxes(P, -1, -2))

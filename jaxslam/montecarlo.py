@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import hashlib
 import json
 import os
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -212,6 +214,7 @@ def _filter_chunk(filt_static, scn_static, dyn, keys, data):
 # static choice and constant, so equal text is the same computation), most recent last.
 _COMPILED: dict[str, Any] = {}
 _COMPILED_MAX = 8
+_COMPILED_LOCK = threading.Lock()  # programs are compiled on two threads (`montecarlo`)
 
 
 def _compile(lowered, options: dict[str, Any] | None = None):
@@ -219,13 +222,15 @@ def _compile(lowered, options: dict[str, Any] | None = None):
     earlier in this process (a repeated study costs its lowering, not XLA's compilation)."""
     text = lowered.as_text() + repr(sorted((options or {}).items()))
     key = hashlib.sha256(text.encode()).hexdigest()
-    if key in _COMPILED:
-        _COMPILED[key] = _COMPILED.pop(key)  # most recently used
-        return _COMPILED[key]
+    with _COMPILED_LOCK:
+        if key in _COMPILED:
+            _COMPILED[key] = _COMPILED.pop(key)  # most recently used
+            return _COMPILED[key]
     compiled = lowered.compile(compiler_options=options)
-    _COMPILED[key] = compiled
-    while len(_COMPILED) > _COMPILED_MAX:
-        del _COMPILED[next(iter(_COMPILED))]
+    with _COMPILED_LOCK:
+        _COMPILED[key] = compiled
+        while len(_COMPILED) > _COMPILED_MAX:
+            del _COMPILED[next(iter(_COMPILED))]
     return compiled
 
 
@@ -354,9 +359,12 @@ def montecarlo(
         t0 = time.perf_counter()
         k = jax.device_put(_pad_runs(keys[:chunk_size], batch), run_sharding)
         sim_lowered = sim_fn.lower(scn_dyn, k)
-        filter_lowered = filter_fn.lower(dyn, k, sim_lowered.out_info)
-        simulate_chunk = _compile(sim_lowered, SIMULATOR_COMPILER_OPTIONS)
-        filter_chunk = _compile(filter_lowered)
+        # XLA compiles with the GIL released: the simulator compiles on a thread while this
+        # one lowers and compiles the filter (the main job's compile: 6.9 -> 6.1 s on 2 cores).
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            sim_compiled = pool.submit(_compile, sim_lowered, SIMULATOR_COMPILER_OPTIONS)
+            filter_chunk = _compile(filter_fn.lower(dyn, k, sim_lowered.out_info))
+            simulate_chunk = sim_compiled.result()
         compile_seconds = time.perf_counter() - t0
 
     acc = _Accumulator(runs, scenario.num_epochs)

@@ -21,6 +21,7 @@ from linear_models import Relative, Translate, linear_problem
 
 import jaxslam as js
 from jaxslam.models._acfr import WhiteControlNoise
+from jaxslam.models._base import step_trajectory
 from jaxslam.tuning import SteeringBias
 
 DT = 0.025
@@ -236,6 +237,54 @@ def test_two_point_transition_jacobian_is_F_x_for_every_model():
         two = m.transition_jacobian(pose, m(pose, u, 0.1))
         np.testing.assert_allclose(two, Fx, atol=1e-12, err_msg=type(m).__name__)
         np.testing.assert_allclose(two, jax.jacfwd(m.__call__)(pose, u, 0.1), atol=1e-12)
+
+
+def test_rigid_trajectory_is_the_chain_of_steps():
+    """`AbstractMotionModel.trajectory` of a rigid model (increments composed in closed form)
+    against `step_trajectory` (the model applied one step after the other), for every
+    shipped model, over a chain that turns through +-pi, with zero-length steps; values and
+    the gradient w.r.t. the start pose, the controls and a model parameter."""
+    rng = np.random.default_rng(7)
+    S = 24
+    dt = jnp.asarray(rng.uniform(0.0, 0.3, S)).at[5].set(0.0).at[17].set(0.0)
+    pose = jnp.array([3.0, -1.0, 2.9])  # turning left: the heading wraps past pi
+    models = [
+        (js.Bicycle(2.5), [3.0, 0.4]),
+        (js.Unicycle(), [2.0, 0.8]),
+        (js.AcfrUte(), [3.0, 0.3]),
+        (SteeringBias(js.Bicycle(2.5), 0.03), [3.0, 0.4]),
+        (WhiteControlNoise(js.AcfrUte(), 0.025), [3.0, 0.3]),
+    ]
+
+    def loss(pose, u, m, traj):
+        x = traj(m, pose, u, dt)
+        return jnp.sum(jnp.sin(x[:, 2]) + x[:, 0] * x[:, 1] / 10)
+
+    @eqx.filter_jit
+    def both(m, u):  # poses and gradients (start pose, controls, model) of both
+        grad = jax.grad(loss, (0, 1, 2))
+        traj = type(m).trajectory
+        return (traj(m, pose, u, dt), grad(pose, u, m, traj)), (
+            step_trajectory(m, pose, u, dt),
+            grad(pose, u, m, step_trajectory),
+        )
+
+    for m, u in models:
+        u = jnp.asarray(u) * (1.0 + 0.2 * jnp.asarray(rng.standard_normal((S, 2))))
+        (a, ga), (b, gb) = both(m, u)
+        name = type(m).__name__
+        assert np.any(np.diff(b[:, 2]) < -6), name  # the chain wraps past pi
+        np.testing.assert_allclose(a[:, :2], b[:, :2], rtol=1e-13, atol=1e-13, err_msg=name)
+        np.testing.assert_allclose(a[:, 2], b[:, 2], rtol=0, atol=1e-13, err_msg=name)
+        assert np.all((a[:, 2] >= -np.pi) & (a[:, 2] < np.pi))
+        np.testing.assert_array_equal(a[5], a[4])  # a zero-length step, bit for bit
+        np.testing.assert_array_equal(a[17], a[16])
+        for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-11, atol=1e-12, err_msg=name)
+    x = jnp.array([0.0, 0.0, 0.1])  # a model that does not say it is rigid keeps the scan
+    np.testing.assert_array_equal(
+        Translate().trajectory(x, u, dt), step_trajectory(Translate(), x, u, dt)
+    )
 
 
 @pytest.mark.parametrize("variant", ["standard", "fej", "ideal"])

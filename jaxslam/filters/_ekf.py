@@ -448,23 +448,20 @@ class EKFSLAM(AbstractFilter):
         estimates, the first estimates or the truth), and a product of such matrices is
         ``rigid_jacobian`` of its end points. So the epoch is written in closed form, all
         steps at once: ``Phi = rigid_jacobian(a_0, a_S)`` and ``P_vv = Phi P_vv Phi^T +
-        sum_s B_s Q B_s^T`` with ``B_s = rigid_jacobian(a_{s+1}, a_S) F_u,s``. Only the poses
-        are a chain (a scan of the model); a chain of 3x3 covariance products costs a few
-        dozen small kernels per step in reverse mode. Other models take `_propagate_steps`,
-        the step-by-step recursion (the reference the closed form is tested against).
+        sum_s B_s Q B_s^T`` with ``B_s = rigid_jacobian(a_{s+1}, a_S) F_u,s``, and the poses
+        by `AbstractMotionModel.trajectory` (cumulative sums, no loop either): a chain of steps
+        costs a few small kernels per step, and a few dozen per step in reverse mode. Other
+        models take `_propagate_steps`, the step-by-step recursion (the reference the closed
+        form is tested against).
         """
         motion = self.motion
         if not motion.rigid:
             return self._propagate_steps(state, Q, controls, dt)
         lin = state.lin
         S = dt.shape[0]
-
-        def step(xv, inp):
-            xn = motion(xv, *inp)
-            return xn, xn
-
         x0 = state.mean[:3]
-        xv, after = jax.lax.scan(step, x0, (controls, dt))  # x_1..x_S
+        after = motion.trajectory(x0, controls, dt)  # x_1..x_S, in closed form
+        xv = after[-1]
         if self.linearization == "ideal":  # the true poses the steps connect
             a = jax.lax.dynamic_slice_in_dim(self.truth.poses, lin.step, S + 1)
             at, first, later = a[:-1], a[0], a[1:]

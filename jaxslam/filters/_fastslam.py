@@ -271,6 +271,10 @@ class FastSLAM(AbstractFilter):
             if scale is not None:
                 noise = noise * jax.vmap(scale)(dt).astype(dtype)[None, :, None]
 
+            # Both versions scan the steps rather than use `AbstractMotionModel.trajectory`'s
+            # closed form (and EKFSLAM's for the pose covariance): batched over particles the
+            # loop is cheap and the closed form's extra rotations are not (measured, 100
+            # particles x 8 runs: 1.0 440k -> 369k, 2.0 263k -> 218k particle-epochs/s).
             def move(pose, eps):
                 def step(x, inp):
                     u, h = inp

@@ -8,15 +8,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import wrap_angle
+from .._misc import wrap_if_needed
 from ._base import AbstractMotionModel
-
-
-def _wrap_if_needed(a: Array) -> Array:
-    """`wrap_angle`, but the identity (bit for bit) on angles already in [-pi, pi), so a
-    zero-length step leaves the heading exactly unchanged."""
-    inside = (a >= -jnp.pi) & (a < jnp.pi)
-    return jnp.where(inside, a, wrap_angle(a))
 
 
 class AcfrUte(AbstractMotionModel):
@@ -72,7 +65,7 @@ class AcfrUte(AbstractMotionModel):
     def __call__(self, pose, control, dt):
         xdot, ydot, omega, _ = self._rates(pose, control)
         return jnp.stack(
-            [pose[0] + dt * xdot, pose[1] + dt * ydot, _wrap_if_needed(pose[2] + dt * omega)]
+            [pose[0] + dt * xdot, pose[1] + dt * ydot, wrap_if_needed(pose[2] + dt * omega)]
         )
 
     def jacobians(self, pose, control, dt):

@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._misc import wrap_if_needed
+
 
 class AbstractMotionModel(eqx.Module):
     """A vehicle motion model ``pose_k = f(pose_{k-1}, control_k, dt)``.
@@ -18,10 +20,11 @@ class AbstractMotionModel(eqx.Module):
     (which the test suite checks against ``jax.jacfwd``).
 
     A model that moves the vehicle rigidly in its own frame (every planar vehicle model: see
-    `transition_jacobian`) sets ``rigid = True``: its ``F_x`` is then
-    ``rigid_jacobian(pose, next_pose)``, and `jaxslam.EKFSLAM` composes a whole epoch's steps in
-    closed form instead of one 3x3 product at a time (the same numbers, far fewer kernels
-    in reverse mode). The default, ``False``, is always correct.
+    `transition_jacobian`), i.e. ``f(x, u, dt) = x (+) f(0, u, dt)``, sets ``rigid = True``:
+    its ``F_x`` is then ``rigid_jacobian(pose, next_pose)``, a chain of its steps is a
+    composition of increments (`trajectory`), and `jaxslam.EKFSLAM` composes a whole epoch's
+    steps in closed form instead of one step at a time (the same numbers up to rounding, with
+    far fewer kernels). The default, ``False``, is always correct.
     """
 
     control_dim: eqx.AbstractClassVar[int]
@@ -48,6 +51,23 @@ class AbstractMotionModel(eqx.Module):
         """Jacobians ``(F_x, F_u)`` of the step w.r.t. pose and control (autodiff by default)."""
         return jax.jacfwd(self.__call__, argnums=(0, 1))(pose, control, dt)
 
+    def trajectory(
+        self, pose: Float[Array, 3], controls: Float[Array, "S c"], dt: Float[Array, " S"]
+    ) -> Float[Array, "S 3"]:
+        """The poses after each of ``S`` steps from `pose`, headings wrapped to [-pi, pi).
+
+        A rigid model's step is an increment in the vehicle's own frame,
+        ``f(x, u, dt) = x (+) f(0, u, dt)`` (``(+)``: composition in SE(2)), so the chain is
+        written in closed form: the headings are the start heading plus cumulative sums of the
+        increments' rotations, the positions the start plus cumulative sums of the increments
+        rotated into the world frame (`compose_increments`; the same numbers up to rounding,
+        no sequential loop). Other models: one step after the other (`step_trajectory`).
+        """
+        if not self.rigid:
+            return step_trajectory(self, pose, controls, dt)
+        origin = jnp.zeros_like(pose)
+        return compose_increments(pose, jax.vmap(self, (None, 0, 0))(origin, controls, dt))
+
     def transition_jacobian(
         self, pose: Float[Array, 3], next_pose: Float[Array, 3]
     ) -> Float[Array, "3 3"]:
@@ -62,6 +82,37 @@ class AbstractMotionModel(eqx.Module):
         A model that is not rigid-body equivariant must override this.
         """
         return rigid_jacobian(pose, next_pose)
+
+
+def step_trajectory(
+    model: AbstractMotionModel,
+    pose: Float[Array, 3],
+    controls: Float[Array, "S c"],
+    dt: Float[Array, " S"],
+) -> Float[Array, "S 3"]:
+    """`AbstractMotionModel.trajectory` one step after the other (a scan of the model): the
+    definition, for any model."""
+
+    def step(x, inp):
+        x = model(x, *inp)
+        return x, x
+
+    return jax.lax.scan(step, pose, (controls, dt))[1]
+
+
+def compose_increments(pose: Float[Array, 3], deltas: Float[Array, "S 3"]) -> Float[Array, "S 3"]:
+    """The poses ``x_1..x_S`` of the chain ``x_{s+1} = x_s (+) deltas_s`` from ``x_0 = pose``,
+    each ``delta = (dx, dy, dphi)`` in the frame of the pose it starts from: headings
+    ``phi_s = phi_0 + sum_{t<s} dphi_t``, positions ``p_s = p_0 + sum_{t<s} R(phi_t) (dx, dy)_t``,
+    all steps at once (cumulative sums: no loop). Headings are wrapped to [-pi, pi), and one
+    already inside is kept bit for bit (a zero increment is exact)."""
+    turned = jnp.cumsum(deltas[:, 2])  # heading change after each step
+    start = pose[2] + jnp.concatenate([jnp.zeros_like(turned[:1]), turned[:-1]])  # ... before
+    c, s = jnp.cos(start), jnp.sin(start)
+    dx, dy = deltas[:, 0], deltas[:, 1]
+    moved = jnp.cumsum(jnp.stack([c * dx - s * dy, s * dx + c * dy], axis=-1), axis=0)
+    heading = wrap_if_needed(pose[2] + turned)
+    return jnp.concatenate([pose[:2] + moved, heading[:, None]], axis=1)
 
 
 def rigid_jacobian(pose: Float[Array, 3], point: Float[Array, " 2+"]) -> Float[Array, "3 3"]:
