@@ -36,6 +36,17 @@ _LOG_2PI = math.log(2 * math.pi)
 _DOWNDATE_BLOCK = 4
 
 
+def _recomputed(f):
+    """`f` under `jax.checkpoint`: in reverse mode its intermediates are recomputed from its
+    inputs instead of stored. For the epoch's small elementwise pieces (the models and their
+    Jacobians, the ``2k x 2k`` Cholesky factor, the triangular solves) storing means one
+    scan output, i.e. one more kernel, per scalar intermediate per epoch: with them
+    recomputed a differentiated epoch stores 67 residuals instead of 186 (gradient benchmark:
+    1.46 -> 1.40 s, peak 28.3 -> 27.0 MB, its compile 21.9 -> 19.0 s). Forward runs are
+    unchanged."""
+    return jax.checkpoint(lambda *a: f(*a), prevent_cse=False)
+
+
 def _matmul3(a, b):
     """``a @ b`` for small trailing matrices, written as a sum of broadcast products (XLA
     fuses it with its neighbours, where a ``dot`` would be a library call of its own)."""
@@ -101,7 +112,7 @@ def _solve_leading(L, B, upd):
     evaluated)."""
     k = upd.shape[0]
     if k <= _DOWNDATE_BLOCK:
-        return solve_lower(L, B)
+        return _recomputed(solve_lower)(L, B)
     sizes = tuple(range(_DOWNDATE_BLOCK, k, _DOWNDATE_BLOCK)) + (k,)
     need = jnp.sum(upd)
     branch = batch_max(jnp.searchsorted(jnp.asarray(sizes), need))  # one for a named batch
@@ -449,10 +460,10 @@ class EKFSLAM(AbstractFilter):
         ``rigid_jacobian`` of its end points. So the epoch is written in closed form, all
         steps at once: ``Phi = rigid_jacobian(a_0, a_S)`` and ``P_vv = Phi P_vv Phi^T +
         sum_s B_s Q B_s^T`` with ``B_s = rigid_jacobian(a_{s+1}, a_S) F_u,s``, and the poses
-        by `AbstractMotionModel.trajectory` (cumulative sums, no loop either): a chain of steps
-        costs a few small kernels per step, and a few dozen per step in reverse mode. Other
-        models take `_propagate_steps`, the step-by-step recursion (the reference the closed
-        form is tested against).
+        by `AbstractMotionModel.trajectory` (cumulative sums, no loop either): a scan costs a
+        few small kernels per step, a few dozen per step in reverse mode. Other models take
+        `_propagate_steps`, the step-by-step recursion (the reference the closed form is tested
+        against).
         """
         motion = self.motion
         if not motion.rigid:
@@ -460,7 +471,7 @@ class EKFSLAM(AbstractFilter):
         lin = state.lin
         S = dt.shape[0]
         x0 = state.mean[:3]
-        after = motion.trajectory(x0, controls, dt)  # x_1..x_S, in closed form
+        after = _recomputed(motion.trajectory)(x0, controls, dt)  # x_1..x_S, in closed form
         xv = after[-1]
         if self.linearization == "ideal":  # the true poses the steps connect
             a = jax.lax.dynamic_slice_in_dim(self.truth.poses, lin.step, S + 1)
@@ -469,7 +480,7 @@ class EKFSLAM(AbstractFilter):
             at = jnp.concatenate([x0[None], after[:-1]])
             first = x0 if lin is None else lin.pose
             later = after
-        _, Fu = jax.vmap(motion.jacobians)(at, controls, dt)  # (S, 3, c)
+        _, Fu = _recomputed(jax.vmap(motion.jacobians))(at, controls, dt)  # (S, 3, c)
         d = later[-1, :2] - later[:, :2]  # a_S - a_{s+1}, (S, 2)
         B = jnp.stack(  # rigid_jacobian(a_{s+1}, a_S) F_u,s
             [Fu[:, 0] - d[:, 1, None] * Fu[:, 2], Fu[:, 1] + d[:, 0, None] * Fu[:, 2], Fu[:, 2]],
@@ -740,11 +751,13 @@ class EKFSLAM(AbstractFilter):
             innovation, linearised at the full state vector `point`."""
             xv = point[:3]
             lm = point[3:].reshape(self.capacity, 2)[slots]
-            zhat = jax.vmap(sensor, (None, 0))(xv, lm)
+            zhat = _recomputed(jax.vmap(sensor, (None, 0)))(xv, lm)
             if points is None:
-                Hv, Hf = jax.vmap(sensor.jacobians, (None, 0))(xv, lm)
+                Hv, Hf = _recomputed(jax.vmap(sensor.jacobians, (None, 0)))(xv, lm)
             else:
-                Hv, Hf = jax.vmap(sensor.jacobians, (None, 0))(points[0], points[1][slots])
+                Hv, Hf = _recomputed(jax.vmap(sensor.jacobians, (None, 0)))(
+                    points[0], points[1][slots]
+                )
             Hv = jnp.where(mask, Hv, 0.0)
             Hf = jnp.where(mask, Hf, 0.0)
             nu = sensor.residual(z, zhat)
@@ -765,10 +778,10 @@ class EKFSLAM(AbstractFilter):
                 "malb,lcb->malc", HP[:, :, cols], Hf
             )
             S = symmetrize(HPHt.reshape(2 * k, 2 * k) + R_blocks)
-            L = cholesky(S)
+            L = _recomputed(cholesky)(S)
             HP = HP.reshape(2 * k, n)
             Wt = _solve_leading(L, HP, upd)  # (P H^T L^-T)^T, rows contiguous for the downdate
-            v = solve_lower(L, nu.reshape(-1))
+            v = _recomputed(solve_lower)(L, nu.reshape(-1))
             return Hv, Hf, HP.T, L, Wt, v
 
         def corrected(Wt, v):
@@ -842,8 +855,8 @@ class EKFSLAM(AbstractFilter):
         slot = jnp.where(do, slot, N).astype(jnp.int32)  # N: out of bounds, dropped by scatters
 
         xv = mean[:3]
-        m_new = jax.vmap(sensor.inverse, (None, 0))(xv, z)  # (M, 2)
-        Gv, Gz = jax.vmap(sensor.inverse_jacobians, (None, 0))(xv, z)
+        m_new = _recomputed(jax.vmap(sensor.inverse, (None, 0)))(xv, z)  # (M, 2)
+        Gv, Gz = _recomputed(jax.vmap(sensor.inverse_jacobians, (None, 0)))(xv, z)
         if points is not None:
             # The landmark is carried rigidly with the pose: G_v = [I, J (m - p)], taken between
             # the pose's and the landmark's first estimates (FEJ) or true values (ideal).
