@@ -285,6 +285,8 @@ def test_rigid_trajectory_is_the_chain_of_steps():
     np.testing.assert_array_equal(
         Translate().trajectory(x, u, dt), step_trajectory(Translate(), x, u, dt)
     )
+    for m in [js.Bicycle(2.5), Translate()]:  # float64 parameters, a float32 pose
+        assert m.trajectory(x.astype(jnp.float32), u, dt).dtype == jnp.float32
 
 
 @pytest.mark.parametrize("variant", ["standard", "fej", "ideal"])

@@ -15,6 +15,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._misc import symmetrize, wrap_angle
 from .._solution import RESULTS
 from ..models import AbstractMotionModel, RangeBearing
+from ..models._base import step_trajectory
 from ..sim import Scenario
 from ._association import (
     DROPPED,
@@ -271,17 +272,13 @@ class FastSLAM(AbstractFilter):
             if scale is not None:
                 noise = noise * jax.vmap(scale)(dt).astype(dtype)[None, :, None]
 
-            # Both versions scan the steps rather than use `AbstractMotionModel.trajectory`'s
-            # closed form (and EKFSLAM's for the pose covariance): batched over particles the
-            # loop is cheap and the closed form's extra rotations are not (measured, 100
-            # particles x 8 runs: 1.0 440k -> 369k, 2.0 263k -> 218k particle-epochs/s).
+            # Both versions go one step at a time (`step_trajectory`, not the closed form of
+            # `AbstractMotionModel.trajectory` and EKFSLAM's pose covariance): batched over
+            # particles the loop is cheap and the closed form's extra rotations are not
+            # (measured, 100 particles x 8 runs: 1.0 440k -> 369k, 2.0 263k -> 218k
+            # particle-epochs/s).
             def move(pose, eps):
-                def step(x, inp):
-                    u, h = inp
-                    return motion(x, u, h).astype(dtype), None
-
-                x, _ = jax.lax.scan(step, pose, (controls + eps, dt))
-                return x
+                return step_trajectory(motion, pose, controls + eps, dt)[-1]
 
             poses = jax.vmap(move)(state.poses, noise)
             pose_covs = state.pose_covs

@@ -54,7 +54,8 @@ class AbstractMotionModel(eqx.Module):
     def trajectory(
         self, pose: Float[Array, 3], controls: Float[Array, "S c"], dt: Float[Array, " S"]
     ) -> Float[Array, "S 3"]:
-        """The poses after each of ``S`` steps from `pose`, headings wrapped to [-pi, pi).
+        """The poses after each of ``S`` steps from `pose` (in its dtype), headings wrapped to
+        [-pi, pi).
 
         A rigid model's step is an increment in the vehicle's own frame,
         ``f(x, u, dt) = x (+) f(0, u, dt)`` (``(+)``: composition in SE(2)), so the chain is
@@ -65,8 +66,8 @@ class AbstractMotionModel(eqx.Module):
         """
         if not self.rigid:
             return step_trajectory(self, pose, controls, dt)
-        origin = jnp.zeros_like(pose)
-        return compose_increments(pose, jax.vmap(self, (None, 0, 0))(origin, controls, dt))
+        deltas = jax.vmap(self, (None, 0, 0))(jnp.zeros_like(pose), controls, dt)
+        return compose_increments(pose, deltas).astype(pose.dtype)
 
     def transition_jacobian(
         self, pose: Float[Array, 3], next_pose: Float[Array, 3]
@@ -90,11 +91,11 @@ def step_trajectory(
     controls: Float[Array, "S c"],
     dt: Float[Array, " S"],
 ) -> Float[Array, "S 3"]:
-    """`AbstractMotionModel.trajectory` one step after the other (a scan of the model): the
-    definition, for any model."""
+    """`AbstractMotionModel.trajectory` one step after the other (a scan of the model, each
+    pose in `pose`'s dtype): the definition, for any model."""
 
     def step(x, inp):
-        x = model(x, *inp)
+        x = model(x, *inp).astype(pose.dtype)
         return x, x
 
     return jax.lax.scan(step, pose, (controls, dt))[1]
