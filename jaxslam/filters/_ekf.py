@@ -111,18 +111,19 @@ def _solve_leading(L, B, upd):
     batch's largest when the runs axis is named `RUN_AXIS`, otherwise every branch is
     evaluated)."""
     k = upd.shape[0]
+    solve = _recomputed(solve_lower)  # unrolled: recomputed, not stored, in reverse mode
     if k <= _DOWNDATE_BLOCK:
-        return _recomputed(solve_lower)(L, B)
+        return solve(L, B)
     sizes = tuple(range(_DOWNDATE_BLOCK, k, _DOWNDATE_BLOCK)) + (k,)
     need = jnp.sum(upd)
     branch = batch_max(jnp.searchsorted(jnp.asarray(sizes), need))  # one for a named batch
 
     def leading(b):
-        def solve(L, B):
-            W = solve_lower(L[: 2 * b, : 2 * b], B[: 2 * b])
+        def solve_block(L, B):
+            W = solve(L[: 2 * b, : 2 * b], B[: 2 * b])
             return jnp.concatenate([W, jnp.zeros((2 * (k - b),) + B.shape[1:], B.dtype)])
 
-        return solve
+        return solve_block
 
     return jax.lax.switch(branch, [leading(b) for b in sizes], L, B)
 
