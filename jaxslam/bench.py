@@ -8,6 +8,7 @@ jax.config.update("jax_enable_x64", True)
 from jaxslam import bench, scenarios
 
 rows = bench.montecarlo_rates(scenarios.loop(), runs=[1, 100])
+cold_warm = bench.fresh_process_compile(runs=10)  # jaxslam montecarlo in two new processes
 row = bench.capacity_row(scenarios.loop(), capacity=100, runs=100, epochs=50)
 rows = bench.dynamax_rates(scenarios.loop(), runs=[1, 100])  # needs jaxslam[bench]
 ```
@@ -21,6 +22,11 @@ with dynamax's generic EKF (`dynamax_rates`, `KnownMapEKF`) needs the benchmark-
 from __future__ import annotations
 
 import functools
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -107,6 +113,29 @@ def montecarlo_rates(
                 "run_epochs_per_second": r * scenario.num_epochs / res.run_seconds,
             }
         )
+    return out
+
+
+def fresh_process_compile(runs: int, cli_args: Sequence[str] = ()) -> dict[str, float]:
+    """First-call compile time of the main job in a new process (``jaxslam montecarlo --runs
+    runs *cli_args``), once with an empty persistent compilation cache and once more with the
+    cache that run filled: what a user waits for on a machine's first run, and on every later
+    run of the same study (the warm figure is the tracing and lowering that the cache cannot
+    skip). Each is a subprocess with its own throwaway cache; ``*_compile_seconds`` come from
+    its ``summary.json``."""
+    out = {"runs": runs}
+    with tempfile.TemporaryDirectory(prefix="jaxslam-bench-") as tmp:
+        for name in ("empty_cache", "warm_cache"):
+            folder = os.path.join(tmp, name)
+            cmd = [sys.executable, "-m", "jaxslam", "montecarlo", "--runs", str(runs), "--quiet"]
+            cmd += ["--out", folder, "--compile-cache", os.path.join(tmp, "cache"), *cli_args]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(
+                    f"bench: {' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}"
+                )
+            with open(os.path.join(folder, "summary.json")) as f:
+                out[f"{name}_compile_seconds"] = json.load(f)["compile_seconds"]
     return out
 
 

@@ -28,6 +28,16 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--loops", type=int, help="loops of the waypoint list (default 1)")
 
 
+def _scenario_argv(args) -> list[str]:
+    """The `_scenario_args` options of `args` as a command line (for a subprocess)."""
+    argv = []
+    for name in ("landmarks", "waypoints", "config", "loops"):
+        value = getattr(args, name, None)
+        if value is not None:
+            argv += [f"--{name}", str(value)]
+    return argv
+
+
 def _filter_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("filter")
     g.add_argument(
@@ -196,6 +206,63 @@ def _cpu_devices_args(p: argparse.ArgumentParser) -> None:
         "process may use, os.sched_getaffinity; 1 under --distributed; JAX_NUM_CPU_DEVICES or "
         "XLA_FLAGS=--xla_force_host_platform_device_count, where set, win)",
     )
+
+
+COMPILE_CACHE_ENV = "JAXSLAM_COMPILE_CACHE"
+_CACHE_OFF = ("off", "none", "0", "false", "no", "")
+
+
+def default_compile_cache_dir() -> str:
+    """``$XDG_CACHE_HOME/jaxslam/xla`` (``~/.cache/jaxslam/xla`` by default)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxslam", "xla")
+
+
+def _compile_cache_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--compile-cache",
+        metavar="DIR|off",
+        help="JAX's persistent compilation cache: a later process with the same programs loads "
+        f"them instead of compiling (default: ${COMPILE_CACHE_ENV}, else JAX's own "
+        "JAX_COMPILATION_CACHE_DIR where set, else ~/.cache/jaxslam/xla; 'off' disables it)",
+    )
+
+
+def _set_compile_cache(args) -> str | None:
+    """Point JAX's persistent compilation cache at the directory the options name (see
+    `_compile_cache_args`), before anything compiles; returns it, or ``None`` when off. Like
+    `_set_cpu_devices`, only the CLI sets this global option, never the library.
+
+    The cache is JAX's (``jax.config``'s ``jax_compilation_cache_dir``): an entry is keyed by
+    the program, the compile options, the devices and the jax/jaxlib versions, so a changed
+    study, device count or install compiles afresh. Programs that compile in under
+    `_CACHE_MIN_COMPILE_SECONDS` are not stored. Delete the directory to empty it."""
+    import jax
+
+    setting = args.compile_cache
+    if setting is None:
+        setting = os.environ.get(COMPILE_CACHE_ENV)
+    if setting is None:
+        if jax.config.jax_compilation_cache_dir:  # configured through JAX itself
+            return jax.config.jax_compilation_cache_dir
+        setting = default_compile_cache_dir()
+    if setting.strip().lower() in _CACHE_OFF:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    path = os.path.abspath(os.path.expanduser(setting))
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:  # e.g. a read-only home: compile every time, say so once
+        print(f"jaxslam: no compilation cache at {path} ({e}); compiling afresh", file=sys.stderr)
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", _CACHE_MIN_COMPILE_SECONDS)
+    return path
+
+
+_CACHE_MIN_COMPILE_SECONDS = 0.5
 
 
 def _set_cpu_devices(args) -> None:
@@ -577,6 +644,9 @@ def cmd_bench(args) -> int:
     from . import __version__, bench
     from ._io import write_json
 
+    # In-process compile times are first compiles: no persistent cache (not even one set
+    # through JAX_COMPILATION_CACHE_DIR); `fresh_process_compile` measures the cache.
+    jax.config.update("jax_enable_compilation_cache", False)
     scenario = _build_scenario(args)
     device = jax.devices()[0]
     print(
@@ -595,6 +665,16 @@ def cmd_bench(args) -> int:
         print(
             f"{r['runs']:>6} {len(r['blocks']):>6} {r['compile_seconds']:>10.2f} "
             f"{r['run_seconds']:>8.2f} {r['run_epochs_per_second']:>13,.0f} {x:>6.2f}"
+        )
+    fresh = None
+    if not args.no_fresh_process:
+        argv = _scenario_argv(args) + (["--float32"] if args.float32 else [])
+        argv += ["--cpu-devices", str(jax.device_count())]
+        fresh = bench.fresh_process_compile(min(args.runs), argv)
+        print(
+            f"Main job in a new process (jaxslam montecarlo --runs {fresh['runs']}): compile "
+            f"{fresh['empty_cache_compile_seconds']:.2f} s with an empty persistent compilation "
+            f"cache, {fresh['warm_cache_compile_seconds']:.2f} s with the one it filled"
         )
     rows = []
     print(
@@ -640,6 +720,7 @@ def cmd_bench(args) -> int:
         "dtype": "float32" if args.float32 else "float64",
         "scenario": scenario.config,
         "montecarlo": mc,
+        "main_job_new_process": fresh,
         "capacity_scaling": rows,
         "dynamax": dyn,
     }
@@ -713,6 +794,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--num-processes", type=int)
     d.add_argument("--process-id", type=int)
     _cpu_devices_args(mc)
+    _compile_cache_args(mc)
     mc.set_defaults(func=cmd_montecarlo)
 
     si = sub.add_parser("simulate", help="simulate one run to an .npz")
@@ -720,6 +802,7 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--float32", action="store_true")
     si.add_argument("--seed", type=int, default=0)
     si.add_argument("--out", default="sim.npz")
+    _compile_cache_args(si)
     si.set_defaults(func=cmd_simulate)
 
     fi = sub.add_parser("filter", help="run a SLAM filter over measurements in an .npz")
@@ -728,6 +811,7 @@ def build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--data", required=True, help="measurements .npz (see README)")
     fi.add_argument("--seed", type=int, default=0, help="PRNG seed of particle filters")
     fi.add_argument("--out", default="est.npz")
+    _compile_cache_args(fi)
     fi.set_defaults(func=cmd_filter)
     tu = sub.add_parser(
         "tune",
@@ -774,6 +858,7 @@ def build_parser() -> argparse.ArgumentParser:
         "steps per scan)",
     )
     tu.add_argument("--out", default="tune_out")
+    _compile_cache_args(tu)
     tu.set_defaults(func=cmd_tune)
 
     be = sub.add_parser(
@@ -800,6 +885,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also time dynamax's extended_kalman_filter on the same runs (pip install "
         "'jaxslam[bench]')",
+    )
+    be.add_argument(
+        "--no-fresh-process",
+        action="store_true",
+        help="skip timing the main job's compile in two new processes (empty, then warm "
+        "persistent compilation cache)",
     )
     be.add_argument("--out", default="bench_out")
     _cpu_devices_args(be)
@@ -837,6 +928,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--config", metavar="JSON", help="a log.json replacing the log's own")
     rp.add_argument("--no-plots", action="store_true", help="skip map.png and nis.png")
     rp.add_argument("--out", default="replay_out")
+    _compile_cache_args(rp)
     rp.set_defaults(func=cmd_replay)
     return p
 
@@ -849,6 +941,8 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_enable_x64", True)
     if hasattr(args, "cpu_devices"):
         _set_cpu_devices(args)
+    if hasattr(args, "compile_cache"):
+        _set_compile_cache(args)
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError) as e:

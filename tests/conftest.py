@@ -37,3 +37,6 @@ def webmap(webmap_dir):
 
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# No persistent compilation cache from the CLI (in-process or in subprocesses): tests compile
+# afresh and write nothing under ~/.cache; a test that wants one passes --compile-cache.
+os.environ["JAXSLAM_COMPILE_CACHE"] = "off"

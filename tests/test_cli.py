@@ -218,8 +218,16 @@ def test_bench_writes_a_complete_report(tmp_path, blocks):
     cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
     out = tmp_path / "bench"
     argv = ["bench", "--config", str(cfg), "--runs", "2", "--capacity", "8", "--blocks", *blocks]
+    fresh = len(blocks) > 1  # the two new processes (~20 s) in the slow tier only
+    argv += [] if fresh else ["--no-fresh-process"]
     assert main([*argv, "--capacity-runs", "3", "--epochs", "4", "--out", str(out)]) == 0
     b = json.loads((out / "bench.json").read_text())
+    if fresh:
+        f = b["main_job_new_process"]
+        assert f["runs"] == 2
+        assert f["empty_cache_compile_seconds"] > 0 and f["warm_cache_compile_seconds"] > 0
+    else:
+        assert b["main_job_new_process"] is None
     rows = b["montecarlo"]
     assert len(rows) == len(blocks)
     for mc in rows:
@@ -229,3 +237,43 @@ def test_bench_writes_a_complete_report(tmp_path, blocks):
     assert row["state_dim"] == 19 and row["runs"] == 3 and row["epochs"] == 4
     assert row["xla_peak_bytes"] is None or row["xla_peak_bytes"] > 3 * 19 * 19 * 8
     assert 0 < row["roofline_fraction"] < 100 and b["dtype"] == "float64"
+
+
+def test_compile_cache_is_filled_then_used_and_can_be_off(tmp_path):
+    """`--compile-cache DIR`: the first process stores its compiled programs there, a second
+    one with the same study loads them (JAX logs each hit under JAX_LOG_COMPILES) and gives
+    the same results; ``off`` (the test suite's default, through JAXSLAM_COMPILE_CACHE) neither
+    reads nor writes one, even with JAX's own JAX_COMPILATION_CACHE_DIR set (which the flag
+    overrides)."""
+    import os
+    import subprocess
+    import sys
+
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
+    cfg = tmp_path / "small.json"
+    cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
+    cache = tmp_path / "cache"
+    env = {**os.environ, "JAX_LOG_COMPILES": "1", "JAX_COMPILATION_CACHE_DIR": str(cache)}
+
+    def run(name, *flags):
+        argv = ["montecarlo", "--runs", "2", "--config", cfg, "--quiet", "--out", tmp_path / name]
+        p = subprocess.run(
+            [sys.executable, "-m", "jaxslam", *map(str, argv), *flags],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=600,
+        )
+        assert p.returncode == 0, p.stderr
+        return p.stderr.count("Persistent compilation cache hit")
+
+    assert run("off") == 0 and not cache.exists()  # JAXSLAM_COMPILE_CACHE=off (conftest)
+    assert run("first", "--compile-cache", cache) == 0
+    stored = sorted(f.name for f in cache.iterdir() if f.name.endswith("-cache"))
+    assert stored  # the filter's program at least (it compiles in more than 0.5 s)
+    assert run("second", "--compile-cache", cache) >= len(stored)
+    for name in ("second", "off"):
+        a = np.load(tmp_path / "first" / "results.npz")
+        b = np.load(tmp_path / name / "results.npz")
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
