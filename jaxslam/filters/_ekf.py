@@ -63,9 +63,13 @@ def _outer_downdate(P, Wt):
     The rows are contiguous, so the pass vectorises along them (with the gain as columns
     ``(n, r)`` it is ~2x slower on one CPU core).
 
-    Its derivative is given as ``dP - (dWt^T Wt + Wt^T dWt)``, two matrix products, forward
-    and (transposed by JAX) in reverse mode: autodiff of the sum would read the cotangent
-    twice per row of ``Wt``.
+    Its derivative is given as ``dP - (X + X^T)`` with ``X = Wt^T dWt``, a matrix product,
+    forward and (transposed by JAX) in reverse mode: autodiff of the sum would read the
+    cotangent twice per row of ``Wt``. The product is written so that its transpose,
+    ``Wt (P_bar + P_bar^T)``, contracts the rows of the symmetrised cotangent: with
+    ``X = dWt^T Wt`` (the same value) it contracts its columns, which XLA:CPU's batched dot
+    ran 4.5x slower (100 runs of n = 73: 1.42 ms against 0.32 ms; the whole gradient of
+    `experiments/bench_gradient.py --runs 100` 13.1 -> 12.3 s).
     """
     for c in range(Wt.shape[0]):
         P = P - Wt[c][:, None] * Wt[c][None, :]
@@ -75,7 +79,7 @@ def _outer_downdate(P, Wt):
 @_outer_downdate.defjvp
 def _outer_downdate_jvp(primals, tangents):
     (P, Wt), (dP, dWt) = primals, tangents
-    X = dWt.T @ Wt
+    X = Wt.T @ dWt  # not dWt.T @ Wt: see the docstring
     return _outer_downdate(P, Wt), dP - (X + X.T)
 
 
