@@ -15,7 +15,8 @@ wheelbase, steering bias, range bias). Modes:
 Time: compile once, then the best of `--repeats` runs of each, interleaved. Memory: XLA's buffer
 assignment for the compiled executable (arguments + outputs + temporaries; the data are
 arguments, not constants), i.e. the peak the computation itself needs, not the process RSS.
-Writes ``bench_gradient.json`` into `--out`.
+Compiled with `js.filter_compiler_options()`, as `jaxslam.tuning.fit` compiles (`--xla-defaults`:
+without). Writes ``bench_gradient.json`` into `--out`.
 """
 
 from __future__ import annotations
@@ -52,6 +53,12 @@ def main(argv=None):
         default=["forward", "reverse, remat", "reverse, no remat"],
         help='modes to time; "forward" is always included',
     )
+    p.add_argument(
+        "--xla-defaults",
+        action="store_true",
+        help="compile with XLA's defaults instead of js.filter_compiler_options() (what the "
+        "package's fit compiles with)",
+    )
     p.add_argument("--out", default="bench_out")
     args = p.parse_args(argv)
 
@@ -62,10 +69,11 @@ def main(argv=None):
     x0, unravel = jax.flatten_util.ravel_pytree(params)
     K = scn.num_epochs
     c = jt.default_checkpoint(K)
+    options = {} if args.xla_defaults else js.filter_compiler_options()
     print(
         f"{jax.devices()[0].device_kind}, {os.cpu_count()} cores, float64: {args.runs} runs x "
         f"{K} epochs, {args.association} association, capacity {filt.capacity} "
-        f"(state {3 + 2 * filt.capacity}), remat segment {c}"
+        f"(state {3 + 2 * filt.capacity}), remat segment {c}, compiler options {options}"
     )
 
     def nll(x, d, ce):
@@ -84,7 +92,7 @@ def main(argv=None):
     modes = {k: modes[k] for k in wanted}
     for name, fn in modes.items():
         t0 = time.perf_counter()
-        compiled[name] = fn.lower(x0, data).compile()
+        compiled[name] = fn.lower(x0, data).compile(compiler_options=options)
         ma = compiled[name].memory_analysis()
         mem = ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
         rows[name] = {
@@ -127,6 +135,7 @@ def main(argv=None):
                 "capacity": filt.capacity,
                 "checkpoint_every": c,
                 "cores": os.cpu_count(),
+                "compiler_options": options,
                 "modes": rows,
             },
             fh,

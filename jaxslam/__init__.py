@@ -18,6 +18,7 @@ from . import (
 )
 from ._misc import wrap_angle as wrap_angle
 from ._solution import RESULTS as RESULTS
+from ._xla import filter_compiler_options as filter_compiler_options
 from .filters import (
     EKFSLAM as EKFSLAM,
     RUN_AXIS as RUN_AXIS,

@@ -40,6 +40,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._misc import wrap_angle
+from ._xla import filter_compiler_options
 from .filters import EKFSLAM, EKFState, SaveAt, run_filter
 from .models import AbstractMotionModel, NoiseParams
 from .montecarlo import default_chunk_size, montecarlo
@@ -192,7 +193,7 @@ def capacity_row(
         check_vma=False,  # the filter's scans start from run-invariant constants
     )
     t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(meas).compile()
+    compiled = jax.jit(fn).lower(meas).compile(compiler_options=filter_compiler_options())
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()  # of one device's program
     peak = None
@@ -521,7 +522,7 @@ def _compiled_rate(fn, problem, data, repeat: int) -> tuple[float, float]:
     (the problem shared, the data batched over runs)."""
     f = jax.jit(jax.vmap(fn, in_axes=(None,) + (0,) * len(data)))
     t0 = time.perf_counter()
-    compiled = f.lower(problem, *data).compile()
+    compiled = f.lower(problem, *data).compile(compiler_options=filter_compiler_options())
     compile_s = time.perf_counter() - t0
     return compile_s, _best_of(compiled, problem, *data, repeat=repeat)
 

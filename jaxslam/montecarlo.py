@@ -22,6 +22,7 @@ from jaxtyping import PRNGKeyArray
 from . import metrics
 from ._io import write_json, write_npz
 from ._solution import RESULTS, result_name
+from ._xla import filter_compiler_options
 from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import NoiseParams
 from .sim import Scenario, simulate
@@ -363,7 +364,10 @@ def montecarlo(
         # one lowers and compiles the filter (the main job's compile: 6.9 -> 6.1 s on 2 cores).
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
             sim_compiled = pool.submit(_compile, sim_lowered, SIMULATOR_COMPILER_OPTIONS)
-            filter_chunk = _compile(filter_fn.lower(dyn, k, sim_lowered.out_info))
+            filter_chunk = _compile(
+                filter_fn.lower(dyn, k, sim_lowered.out_info),
+                filter_compiler_options(devices[0].platform),
+            )
             simulate_chunk = sim_compiled.result()
         compile_seconds = time.perf_counter() - t0
 

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from ._io import atomic_path, write_json
+from ._xla import filter_compiler_options
 
 FILTERS = ("ekf", "fastslam2")
 ASSOCIATIONS = ("known", "nn", "jcbb")
@@ -138,7 +139,7 @@ def replay(
     args = (filt, params, meas)
     kwargs = dict(init_pose=pose0, init_cov=cov0, key=key, throw=False)
     t0 = time.perf_counter()
-    compiled = run.lower(*args, **kwargs).compile()
+    compiled = run.lower(*args, **kwargs).compile(compiler_options=filter_compiler_options())
     t1 = time.perf_counter()
     trace = compiled(*args, **kwargs)
     jax.block_until_ready(trace.pose)

@@ -45,6 +45,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, PyTree
 
 from . import metrics
+from ._xla import filter_jit
 from .filters import EKFSLAM, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import AbstractMotionModel, AbstractObservationModel, NoiseParams
 from .sim import Measurements, Scenario, SimData, simulate
@@ -661,13 +662,13 @@ def _evaluate(y, args):
     return loss / scale, loss
 
 
-@eqx.filter_jit
+@filter_jit
 def _solver_init(solver, y, args, options):
     f_struct, aux_struct = jax.eval_shape(_evaluate, y, args)
     return solver.init(_evaluate, y, args, options, f_struct, aux_struct, frozenset())
 
 
-@eqx.filter_jit
+@filter_jit
 def _solver_step(solver, y, args, options, state):
     y, state, aux = solver.step(_evaluate, y, args, options, state, frozenset())
     done, result = solver.terminate(_evaluate, y, args, options, state, frozenset())
@@ -679,7 +680,7 @@ def _solver_step(solver, y, args, options, state):
     return y, state, aux, current, done, result
 
 
-@eqx.filter_jit
+@filter_jit
 def _solver_postprocess(solver, y, aux, args, options, state, result):
     return solver.postprocess(_evaluate, y, aux, args, options, state, frozenset(), result)
 
@@ -855,7 +856,7 @@ def simulate_runs(
     )
 
 
-@eqx.filter_jit
+@filter_jit
 def _consistency(filt, params, data, init_pose):
     tr, truth = _traces(
         filt, params, data, pose=True, init_pose=init_pose, init_cov=None, checkpoint_every=None
@@ -1071,7 +1072,7 @@ def tune_job(
     return out
 
 
-@eqx.filter_jit
+@filter_jit
 def _nis_sums(filt, params, data, init_pose):
     tr, _ = _traces(
         filt, params, data, pose=False, init_pose=init_pose, init_cov=None, checkpoint_every=None

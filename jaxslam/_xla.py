@@ -1,0 +1,64 @@
+"""XLA compile options of the package's own compiled programs, in one place."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+# XLA:CPU hands dots, and multiply-reduce patterns, to YNNPACK library calls. For the small
+# matrices of a filter vmapped over runs (runs x 3x3, 2x73, (8, 3, 2) pairs summed into 3x3,
+# ...) a call cost more per run than the epoch's pass over the covariance; restricted to
+# convolutions (a filter has none), YNNPACK leaves them to XLA's own fused loops.
+# `experiments/bench_gradient.py` (reference map, known association, both cores free): forward
+# 10 runs 0.135 -> 0.120 s, 100 runs 1.327 -> 0.901 s; gradient (remat) 1.386 -> 1.326 s and
+# 12.20 -> 10.98 s; compile times the same. The option is experimental in XLA: where this jaxlib
+# lacks it (older, or renamed later) `filter_compiler_options` returns no options at all.
+_CPU_FILTER_OPTIONS = {
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"
+}
+
+
+@functools.cache
+def _accepted(platform: str, items: tuple[tuple[str, Any], ...]) -> bool:
+    """Whether this XLA compiles a trivial program with these options."""
+    x = jax.device_put(jnp.zeros(()), jax.local_devices(backend=platform)[0])
+    lowered = jax.jit(lambda x: x + 1).lower(x)
+    try:
+        lowered.compile(compiler_options=dict(items))
+    except Exception:  # jax.errors.JaxRuntimeError: INVALID_ARGUMENT: no such compile option
+        return False
+    return True
+
+
+def filter_compiler_options(platform: str | None = None) -> dict[str, Any]:
+    """Compile options for a program that runs filters on `platform` (default: JAX's default
+    backend): on a CPU,
+    YNNPACK library calls limited to convolutions (see the comment above; faster, same results
+    up to rounding); elsewhere, or where this XLA does not know the option, none. The package
+    passes them to the programs it compiles itself (`jaxslam.montecarlo`, `jaxslam.tuning`,
+    the replay, the benchmarks); pass them to your own ``jax.jit(..., compiler_options=...)``
+    around `run_filter`. Asking initialises JAX's backend (not done at import)."""
+    platform = jax.default_backend() if platform is None else platform
+    if platform != "cpu":
+        return {}
+    items = tuple(sorted(_CPU_FILTER_OPTIONS.items()))
+    return dict(items) if _accepted(platform, items) else {}
+
+
+def filter_jit(fun):
+    """``eqx.filter_jit(fun, compiler_options=filter_compiler_options())``, the options resolved
+    at the first call (so that importing the package does not start JAX's backend)."""
+    jitted = None
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        nonlocal jitted
+        if jitted is None:
+            jitted = eqx.filter_jit(fun, compiler_options=filter_compiler_options())
+        return jitted(*args, **kwargs)
+
+    return call

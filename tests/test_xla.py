@@ -1,0 +1,67 @@
+"""The package's XLA compile options (`jaxslam.filter_compiler_options`): what a filter
+compiled with them computes is what it computes without them, an XLA that does not know an
+option gets none, and asking for them is left to the first compile (importing the package
+does not start JAX's backend)."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+
+import jaxslam as js
+from jaxslam import _xla
+
+
+def test_options_do_not_change_what_a_filter_computes():
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
+    scn = js.Scenario.from_dict({**js.scenarios.loop().config, "landmarks": lm, "waypoints": wp})
+    filt = js.EKFSLAM.from_scenario(scn, association="nn")
+    data = jax.vmap(lambda k: js.simulate(k, scn, scn.noise()))(jr.split(jr.key(3), 4))
+
+    def run(meas):
+        tr = js.run_filter(filt, scn.noise(), meas, saveat=js.SaveAt(pose=True), throw=False)
+        return tr.pose, tr.pose_cov, tr.final_state.cov, tr.info.loglik, tr.info.assoc
+
+    options = js.filter_compiler_options()
+    if jax.default_backend() == "cpu":  # this jaxlib knows the option
+        assert options == _xla._CPU_FILTER_OPTIONS
+    lowered = jax.jit(jax.vmap(run)).lower(data.measurements)
+    compiled = lowered.compile(compiler_options=options)
+    if options:  # no YNNPACK library calls left (where this jaxlib makes them at all)
+        assert "__ynn_fusion" not in compiled.as_text()
+    plain = lowered.compile()(data.measurements)
+    tuned = compiled(data.measurements)
+    np.testing.assert_array_equal(plain[-1], tuned[-1])  # the same associations
+    for a, b in zip(plain[:-1], tuned[:-1]):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+
+
+def test_an_option_this_xla_lacks_gives_no_options(monkeypatch):
+    monkeypatch.setattr(_xla, "_CPU_FILTER_OPTIONS", {"xla_cpu_no_such_option_in_any_xla": "1"})
+    assert _xla.filter_compiler_options("cpu") == {}
+    assert _xla.filter_compiler_options("gpu") == {}  # CPU options only
+
+    calls = []
+
+    @_xla.filter_jit
+    def f(x):
+        calls.append(1)
+        return jnp.sin(x) * 2
+
+    np.testing.assert_allclose(f(jnp.arange(3.0)), 2 * np.sin(np.arange(3.0)))
+    f(jnp.arange(3.0) + 1)
+    assert len(calls) == 1  # traced once: one jitted function, resolved at the first call
+
+
+def test_importing_the_package_does_not_start_jax():
+    code = (
+        "import jax, jaxslam, jaxslam.tuning, jaxslam.montecarlo, jaxslam.replay\n"
+        "jax.config.update('jax_num_cpu_devices', 3)\n"  # raises once the backend is up
+        "print(len(jax.devices('cpu')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "3"
