@@ -13,9 +13,10 @@ import jax.numpy as jnp
 # matrices of a filter vmapped over runs (runs x 3x3, 2x73, (8, 3, 2) pairs summed into 3x3,
 # ...) a call cost more per run than the epoch's pass over the covariance; restricted to
 # convolutions (a filter has none), YNNPACK leaves them to XLA's own fused loops.
-# `experiments/bench_gradient.py` (reference map, known association, both cores free): forward
-# 10 runs 0.135 -> 0.120 s, 100 runs 1.327 -> 0.901 s; gradient (remat) 1.386 -> 1.326 s and
-# 12.20 -> 10.98 s; compile times the same. The option is experimental in XLA: where this jaxlib
+# `experiments/bench_gradient.py` against `--xla-defaults` (reference map, known association,
+# both cores free): forward 10 runs 0.136 -> 0.120 s, 100 runs 1.336 -> 0.984 s; gradient
+# (remat) 1.384 -> 1.325 s and 12.30 -> 10.87 s; the main job 53.4-53.9k -> 56.7-57.4k
+# run-epochs/s; compile times the same. The option is experimental in XLA: where this jaxlib
 # lacks it (older, or renamed later) `filter_compiler_options` returns no options at all.
 _CPU_FILTER_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"
@@ -36,12 +37,12 @@ def _accepted(platform: str, items: tuple[tuple[str, Any], ...]) -> bool:
 
 def filter_compiler_options(platform: str | None = None) -> dict[str, Any]:
     """Compile options for a program that runs filters on `platform` (default: JAX's default
-    backend): on a CPU,
-    YNNPACK library calls limited to convolutions (see the comment above; faster, same results
-    up to rounding); elsewhere, or where this XLA does not know the option, none. The package
-    passes them to the programs it compiles itself (`jaxslam.montecarlo`, `jaxslam.tuning`,
-    the replay, the benchmarks); pass them to your own ``jax.jit(..., compiler_options=...)``
-    around `run_filter`. Asking initialises JAX's backend (not done at import)."""
+    backend): on a CPU, YNNPACK library calls limited to convolutions (see the comment above;
+    faster, same results up to rounding); elsewhere, or where this XLA does not know the
+    option, none. The package passes them to the programs it compiles itself
+    (`jaxslam.montecarlo`, `jaxslam.tuning`, the replay, the benchmarks); pass them to your own
+    ``jax.jit(..., compiler_options=...)`` around `run_filter`. Asking initialises JAX's
+    backend (not done at import)."""
     platform = jax.default_backend() if platform is None else platform
     if platform != "cpu":
         return {}

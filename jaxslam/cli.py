@@ -210,6 +210,7 @@ def _cpu_devices_args(p: argparse.ArgumentParser) -> None:
 
 COMPILE_CACHE_ENV = "JAXSLAM_COMPILE_CACHE"
 _CACHE_OFF = ("off", "none", "0", "false", "no", "")
+_CACHE_MIN_COMPILE_SECONDS = 0.5  # quicker programs are not stored
 
 
 def default_compile_cache_dir() -> str:
@@ -260,9 +261,6 @@ def _set_compile_cache(args) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", _CACHE_MIN_COMPILE_SECONDS)
     return path
-
-
-_CACHE_MIN_COMPILE_SECONDS = 0.5
 
 
 def _set_cpu_devices(args) -> None:
