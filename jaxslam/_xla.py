@@ -22,6 +22,13 @@ _CPU_FILTER_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"
 }
 
+# How the package compiles the simulator (`jaxslam.montecarlo`, `jaxslam.tuning`): its cost is
+# random-number generation, whose code LLVM spends ~2 s optimising at XLA's default level for
+# no gain; at level 1 the embedded scenario's vmapped simulator compiles in 1.4 s instead of
+# 3.3 s and gives the same bits in the same time. The filters keep the default level (level 1 does
+# not compile them faster and runs them ~2 % slower).
+SIMULATOR_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+
 
 @functools.cache
 def _accepted(platform: str, items: tuple[tuple[str, Any], ...]) -> bool:

@@ -22,11 +22,10 @@ from jaxtyping import PRNGKeyArray
 from . import metrics
 from ._io import write_json, write_npz
 from ._solution import RESULTS, result_name
-from ._xla import filter_compiler_options
+from ._xla import SIMULATOR_COMPILER_OPTIONS, filter_compiler_options
 from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import NoiseParams
 from .sim import Scenario, simulate
-from .sim._simulate import SIMULATOR_COMPILER_OPTIONS
 
 # Per-epoch diagnostics that particle filters report in their info, averaged over runs if present.
 _PARTICLE_SERIES = ("neff", "resampled", "distinct_ancestors")

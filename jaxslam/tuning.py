@@ -45,11 +45,10 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, PyTree
 
 from . import metrics
-from ._xla import filter_jit
+from ._xla import SIMULATOR_COMPILER_OPTIONS, filter_jit
 from .filters import EKFSLAM, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import AbstractMotionModel, AbstractObservationModel, NoiseParams
 from .sim import Measurements, Scenario, SimData, simulate
-from .sim._simulate import SIMULATOR_COMPILER_OPTIONS
 
 # Offset per observation row (one diagonal element of chol(S)) that keeps the log-determinant
 # residual of `innovation_residuals` real: valid while every diagonal of chol(S) exceeds e^-30.
