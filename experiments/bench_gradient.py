@@ -9,7 +9,11 @@ wheelbase, steering bias, range bias). Modes:
 
 - ``forward``: ``innovation_nll`` only (the baseline);
 - ``reverse, remat``: ``jax.value_and_grad`` with the default rematerialisation
-  (``checkpoint_every = ceil(sqrt(K))``-ish segments, `jaxslam.tuning.default_checkpoint`);
+  (``checkpoint_every = ceil(sqrt(K))``-ish segments, `jaxslam.tuning.default_checkpoint`),
+  which runs the EKF's covariance kernels with their hand-written reverse rules
+  (`EKFSLAM.reverse_kernels`);
+- ``reverse, remat, autodiff``: the same with JAX's autodiff of the plain kernels (the
+  comparison for the hand-written rules);
 - ``reverse, no remat``: the same without checkpointing (every epoch's residuals stored).
 
 Time: compile once, then the best of `--repeats` runs of each, interleaved. Memory: XLA's buffer
@@ -22,6 +26,7 @@ without). Writes ``bench_gradient.json`` into `--out`.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -50,7 +55,7 @@ def main(argv=None):
     p.add_argument(
         "--modes",
         nargs="+",
-        default=["forward", "reverse, remat", "reverse, no remat"],
+        default=["forward", "reverse, remat", "reverse, remat, autodiff", "reverse, no remat"],
         help='modes to time; "forward" is always included',
     )
     p.add_argument(
@@ -76,12 +81,25 @@ def main(argv=None):
         f"(state {3 + 2 * filt.capacity}), remat segment {c}, compiler options {options}"
     )
 
-    def nll(x, d, ce):
-        return jt.innovation_nll(filt, unravel(x), d, checkpoint_every=ce)
+    def nll(x, d, ce, f=filt):
+        return jt.innovation_nll(f, unravel(x), d, checkpoint_every=ce)
+
+    class AutodiffKernels(type(filt)):
+        """The filter as run with checkpoint_every, but with its plain kernels."""
+
+        def for_reverse_mode(self):
+            return self
+
+    plain = AutodiffKernels(
+        **{f.name: getattr(filt, f.name) for f in dataclasses.fields(filt) if f.init}
+    )
 
     modes = {
         "forward": jax.jit(lambda x, d: nll(x, d, "auto")),
         "reverse, remat": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, "auto"))),
+        "reverse, remat, autodiff": jax.jit(
+            jax.value_and_grad(lambda x, d: nll(x, d, "auto", plain))
+        ),
         "reverse, no remat": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, None))),
     }
     compiled, rows = {}, {}
@@ -125,6 +143,12 @@ def main(argv=None):
     if "reverse, remat" in compiled:
         g = jax.tree.leaves(compiled["reverse, remat"](x0, data)[1])
         print("gradient finite:", all(bool(jax.numpy.all(jax.numpy.isfinite(a))) for a in g))
+        if "reverse, remat, autodiff" in compiled:
+            g0 = jax.tree.leaves(compiled["reverse, remat, autodiff"](x0, data)[1])
+            diff = max(
+                float(jax.numpy.max(jax.numpy.abs(a - b) / jax.numpy.abs(b))) for a, b in zip(g, g0)
+            )
+            print(f"hand-written reverse rules vs autodiff: max relative difference {diff:.1e}")
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "bench_gradient.json"), "w", encoding="utf-8") as fh:
         json.dump(

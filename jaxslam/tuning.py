@@ -18,9 +18,13 @@ calibration). The pieces:
 - `tune_job`: the ``jaxslam tune`` job: simulate, fit from a wrong start, write ``tune.json``
   and ``tune.png``.
 
-**Gradients.** All losses run the filter with `run_filter(..., checkpoint_every=c)` (default
+**Gradients.** The losses run the filter with `run_filter(..., checkpoint_every=c)` (default
 ``c ~ sqrt(K)``, `default_checkpoint`), so reverse mode stores the filter state only at segment
-boundaries plus one segment's residuals, not every epoch's covariance. With nearest-neighbour association
+boundaries plus one segment's residuals, not every epoch's covariance, and the EKF's
+covariance kernels take their hand-written reverse rules (`EKFSLAM`, "Reverse mode"). Such a
+run has no forward mode: `jax.jvp` / `jax.jacfwd` of a loss want ``checkpoint_every=None``
+(the default of `innovation_residuals`, whose least-squares solvers differentiate forwards;
+`fit` picks it for a forward-mode solver). With nearest-neighbour association
 the association is decided on the forward pass and held fixed for the gradient (the gradient is
 that of the filter with the associations it chose; it is exact wherever a small change of the
 parameters does not flip a decision).
@@ -377,8 +381,9 @@ def innovation_nll(
     - `data`: `Measurements` or `SimData`, one run ``(K, ...)`` or a batch ``(runs, K, ...)``.
     - `init_pose`, `init_cov`: as for `run_filter` (default: zero pose, zero covariance).
     - `checkpoint_every`: the rematerialisation segment of `run_filter` (``"auto"``:
-      `default_checkpoint`, about ``sqrt(K)``; ``None``: none). It changes memory and time of
-      reverse mode only.
+      `default_checkpoint`, about ``sqrt(K)``; ``None``: none). It sets the run up for reverse
+      mode (memory, time; the same values): with it there is no forward mode (``jax.jvp``,
+      ``jax.jacfwd``), which needs ``None``.
 
     **Returns:** a scalar.
     """
@@ -518,7 +523,7 @@ def innovation_residuals(
     *,
     init_pose: ArrayLike | None = None,
     init_cov: ArrayLike | None = None,
-    checkpoint_every: int | None | str = "auto",
+    checkpoint_every: int | None | str = None,
 ) -> tuple[Float[Array, " r"], Float[Array, ""]]:
     """Residuals ``r`` whose half squared norm is `innovation_nll` plus a constant, for
     least-squares solvers (Levenberg-Marquardt on whitened innovations).
@@ -531,7 +536,9 @@ def innovation_residuals(
     only approximate, so with noise parameters tuned LM converges more slowly than BFGS; for
     model parameters with the noise fixed the whitened innovations carry the curvature.)
 
-    Arguments as `innovation_nll`. **Returns:** ``(residuals, nll)``: the flat residual vector
+    Arguments as `innovation_nll`, but `checkpoint_every` defaults to ``None``: least-squares
+    solvers take the residuals' Jacobian in forward mode, which needs no rematerialisation.
+    **Returns:** ``(residuals, nll)``: the flat residual vector
     and `innovation_nll`.
     """
     tr, _ = _traces(
@@ -733,7 +740,10 @@ def fit(
       with ``False`` (default) read `FitResult.result`.
     - `init_pose`, `init_cov`: the filter's initial pose estimate (default zero, zero cov).
     - `checkpoint_every`: rematerialisation segment for `run_filter` (``"auto"``:
-      `default_checkpoint`, about ``sqrt(K)``).
+      `default_checkpoint`, about ``sqrt(K)``, where the solver differentiates in reverse mode
+      (minimisers by default); ``None`` where it does so in forward mode (least-squares
+      solvers by default, optimistix option ``jac="fwd"``), which stores nothing to
+      rematerialise and is not available for a run set up for reverse mode).
     - `heading_weight`: for ``loss="pose"``.
     - `options`: passed to the solver (e.g. ``{"autodiff_mode": "fwd"}``).
     - `progress`: called as ``progress(step, loss)`` after every step.
@@ -756,6 +766,22 @@ def fit(
         raise TypeError("fit: solver must be an optimistix minimiser or least-squares solver")
     if loss in ("pose", "nees") and not isinstance(data, SimData):
         raise ValueError(f"fit: loss={loss!r} needs ground truth: pass a jaxslam.SimData")
+    options = {} if options is None else dict(options)
+    # Forward-mode solvers (optimistix's least squares by default) need no rematerialisation,
+    # and a run set up for reverse mode (`run_filter`'s checkpoint_every) has no forward mode.
+    if least_squares:
+        forward_mode = options.get("jac", "fwd") == "fwd"
+    else:
+        forward_mode = options.get("autodiff_mode", "bwd") == "fwd"
+    if forward_mode and checkpoint_every == "auto":
+        checkpoint_every = None
+    elif forward_mode and checkpoint_every is not None:
+        raise ValueError(
+            f"fit: checkpoint_every={checkpoint_every!r} sets the filter up for reverse-mode "
+            "derivatives, but this solver differentiates in forward mode (optimistix option "
+            f"{'jac' if least_squares else 'autodiff_mode'}='fwd'): pass checkpoint_every=None "
+            "or 'auto'"
+        )
     spec = _resolve_spec(init_params, tune)
     y0, frozen = eqx.partition(init_params, spec)
     if not jax.tree.leaves(y0):
@@ -772,7 +798,6 @@ def fit(
         meas, _ = _batch(data)
         scale = max(float(np.sum(np.asarray(meas.valid))) / meas.valid.shape[0], 1.0)
     args = (filt, frozen, data, pose0, cov0, jnp.asarray(scale, dtype), cfg)
-    options = {} if options is None else dict(options)
 
     history = []
     state = _solver_init(solver, y0, args, options)

@@ -98,15 +98,24 @@ def test_gradients_match_finite_differences(scenario, data, association):
 
 
 @pytest.mark.parametrize(
-    "association, mode",
-    [("nn", "batch"), pytest.param("known", "sequential", marks=pytest.mark.slow)],
+    "association, mode, reverse",
+    [
+        ("nn", "batch", False),
+        ("nn", "batch", True),
+        pytest.param("known", "sequential", False, marks=pytest.mark.slow),
+        pytest.param("known", "sequential", True, marks=pytest.mark.slow),
+    ],
 )
-def test_update_gradients_finite_at_degenerate_slots(association, mode):
+def test_update_gradients_finite_at_degenerate_slots(association, mode, reverse):
     """Vehicle exactly at the origin, every landmark slot unused and at the origin too, one
     empty measurement slot: the update's gradient w.r.t. state, noise, models and data is
     finite (the unused slots are evaluated and masked; the guards keep masked NaNs out)."""
     N = 4
-    filt = js.EKFSLAM(js.Bicycle(4.0), js.RangeBearing(), N, association=association)
+    filt = js.EKFSLAM(
+        js.Bicycle(4.0), js.RangeBearing(), N, association=association, update_mode=mode
+    )
+    if reverse:  # the covariance kernels' hand-written reverse rules
+        filt = filt.for_reverse_mode()
     noise = js.NoiseParams.from_std(control=[0.3, 0.05], obs=[0.1, 0.02])
     state = filt.init(noise, jnp.zeros(3), 0.01 * jnp.eye(3))
     meas = js.Measurements(
@@ -125,6 +134,7 @@ def test_update_gradients_finite_at_degenerate_slots(association, mode):
         st = f.predict(st, n, meas.controls, meas.dt)
         st, info = f.update(st, n, eqx.tree_at(lambda m: m.z, meas, z))
         st2, info2 = f.update(st, n, eqx.tree_at(lambda m: m.z, meas, z))  # re-observe
+        st2 = f.exposed(st2)
         return (
             info.loglik
             + info2.loglik
@@ -139,6 +149,38 @@ def test_update_gradients_finite_at_degenerate_slots(association, mode):
         assert np.all(np.isfinite(g))
     # the unused slots are exactly where the vehicle is
     assert np.all(np.asarray(state.mean) == 0.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(association="nn", update_mode="sequential", heading_sensor=True),
+        pytest.param(dict(association="known", form="joseph"), marks=pytest.mark.slow),
+        pytest.param(dict(association="nn", linearization="fej"), marks=pytest.mark.slow),
+        pytest.param(dict(association="known", linearization="ideal"), marks=pytest.mark.slow),
+        pytest.param(dict(association="nn", iterations=2), marks=pytest.mark.slow),
+        pytest.param(dict(association="jcbb"), marks=pytest.mark.slow),
+    ],
+    ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()),
+)
+def test_reverse_kernels_give_the_autodiff_gradient(scenario, data, kwargs):
+    """A run set up for reverse mode (checkpoint_every: `EKFSLAM.reverse_kernels`, the
+    covariance's hand-written reverse rules) against plain autodiff of the same losses
+    (checkpoint_every=None), for the filter's variants: the same values and Jacobians. (The
+    batch Cholesky update is covered by `test_gradients_match_finite_differences`.)"""
+    filt = js.EKFSLAM.from_scenario(scenario, capacity=CAPACITY, **kwargs)
+    x0, unravel = jax.flatten_util.ravel_pytree(params0(filt, scenario))
+
+    def losses(x, ce):
+        t = jt.loss_terms(filt, unravel(x), data, init_cov=INIT_COV, checkpoint_every=ce)
+        v = jnp.stack([t["nll"], t["pose"], t["nees"]])
+        return v, v
+
+    plain, v_plain = jax.jit(jax.jacrev(lambda x: losses(x, None), has_aux=True))(x0)
+    reverse, v_rev = jax.jit(jax.jacrev(lambda x: losses(x, "auto"), has_aux=True))(x0)
+    np.testing.assert_allclose(v_rev, v_plain, rtol=1e-12)
+    assert np.all(np.isfinite(plain)) and np.all(np.abs(plain) > 0)
+    np.testing.assert_allclose(reverse, plain, rtol=1e-9, atol=1e-12)
 
 
 def residual_bytes(f, x):

@@ -261,7 +261,7 @@ def test_joint_blocks_diagonal_is_the_individual_innovation_covariance():
     p = random_problem(rng, N=4, M=3, clutter=0)
     C = joint_innovation_blocks(p["Hv"], p["Hf"], jnp.arange(4), p["cov"])
     ekf = js.EKFSLAM(js.Bicycle(), SENSOR, 4)
-    S = ekf._innovation_covariances(p["cov"], p["Hv"], p["Hf"], p["R"])
+    _, S = ekf._innovation_covariances(p["cov"], p["Hv"], p["Hf"], p["R"])
     np.testing.assert_allclose(C[jnp.arange(4), jnp.arange(4)] + p["R"], S, rtol=1e-12)
     np.testing.assert_allclose(C, jnp.transpose(C, (1, 0, 3, 2)), rtol=1e-12)
 

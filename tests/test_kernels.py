@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxslam._misc import SMALL_MATRIX, cholesky, solve_lower
-from jaxslam.filters._ekf import _outer_downdate, _set_rows_and_columns
+from jaxslam.filters._symcov import PLAIN, REVERSE, plain_downdate
 
 
 def _spd(rng, m, batch=()):
@@ -68,14 +68,14 @@ def test_downdate_vjp_matches_autodiff():
     def plain(P, W):
         return P - W.T @ W
 
-    out, vjp = jax.vjp(_outer_downdate, P, W)
+    out, vjp = jax.vjp(plain_downdate, P, W)
     ref_out, ref_vjp = jax.vjp(plain, P, W)
     np.testing.assert_allclose(out, ref_out, rtol=1e-13, atol=1e-13)
     np.testing.assert_array_equal(out, out.T)  # exactly symmetric
     for a, b in zip(vjp(G), ref_vjp(G)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     dP, dW = jnp.asarray(_spd(rng, 9)), jnp.asarray(rng.normal(size=(4, 9)))  # forward mode too
-    _, t = jax.jvp(_outer_downdate, (P, W), (dP, dW))
+    _, t = jax.jvp(plain_downdate, (P, W), (dP, dW))
     _, t_ref = jax.jvp(plain, (P, W), (dP, dW))
     np.testing.assert_allclose(t, t_ref, rtol=1e-12, atol=1e-12)
 
@@ -91,8 +91,69 @@ def test_set_rows_and_columns_vjp_matches_autodiff():
     def plain(P, rows):
         return P.at[idx, :].set(rows, mode="drop").at[:, idx].set(rows.T, mode="drop")
 
-    out, vjp = jax.vjp(lambda P, r: _set_rows_and_columns(P, idx, r), P, rows)
+    out, vjp = jax.vjp(lambda P, r: PLAIN.set_rows(P, idx, r), P, rows)
     ref_out, ref_vjp = jax.vjp(plain, P, rows)
     np.testing.assert_array_equal(out, ref_out)
     for a, b in zip(vjp(G), ref_vjp(G)):
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+
+
+def _epoch_like(ops, P, x):
+    """A composite of every `CovarianceOps` kernel, as an EKF epoch uses them (reads, a
+    prediction-like and an augmentation-like write, a low-rank downdate, block reads, a
+    read-out and an outside use), to a scalar: P symmetric (n = 9), x a parameter vector."""
+    n = P.shape[0]
+    P, top = ops.take_rows(P, 3)
+    A = jnp.eye(3) + 0.1 * x[:9].reshape(3, 3)
+    Pvv = A @ top[:, :3] @ A.T + jnp.diag(x[9:12] ** 2)
+    P = ops.set_rows(P, 3, jnp.concatenate([symmetric(Pvv), A @ top[:, 3:]], axis=1))
+    r = jnp.asarray([5, 6, 5, 3])  # a repeat, as masked observation slots do
+    P, rows = ops.take_rows(P, r)
+    P, top = ops.take_rows(P, 3)
+    Wt = (x[12:16, None] * rows + x[16:20, None] * top[jnp.asarray([0, 1, 2, 0])]) / 10
+    P = ops.downdate(P, Wt)
+    P, blocks = ops.take_blocks(P, 3 + 2 * jnp.arange(3)[:, None] + jnp.arange(2))
+    P, top = ops.take_rows(P, 3)
+    idx = jnp.asarray([7, 8, n, n + 1])  # two dropped
+    new = jnp.einsum("ab,bn->an", x[20:28].reshape(4, 2)[:, :1] * jnp.ones((4, 3)), top) / 5
+    D = jnp.outer(x[28:32], x[28:32]) + jnp.eye(4)
+    new = new.at[:, idx].set(D, mode="drop")  # the block P[idx, idx]: symmetric
+    P = ops.set_rows(P, idx, new)
+    pose = ops.read_leading(3, P)
+    out = ops.exposed(P)
+    return (
+        jnp.sum(jnp.sin(out) * jnp.arange(n * n).reshape(n, n))  # a non-symmetric use
+        + jnp.sum(jnp.cos(blocks) * jnp.arange(12).reshape(3, 2, 2))
+        + jnp.sum(pose * jnp.arange(9).reshape(3, 3))
+        + jnp.sum(Wt**2)
+    )
+
+
+def symmetric(A):
+    return (A + A.T) / 2
+
+
+def test_reverse_covariance_kernels_match_autodiff_of_the_plain_ones():
+    """`_symcov.REVERSE` (hand-written reverse rules, symmetric cotangents) against JAX's
+    autodiff of `_symcov.PLAIN` through every kernel: the same value, the same gradient w.r.t.
+    the parameters, and for P the same symmetric part (all that matters for a symmetric P)."""
+    rng = np.random.default_rng(3)
+    P = jnp.asarray(_spd(rng, 9))
+    x = jnp.asarray(rng.normal(size=32))
+
+    def grad(ops):
+        return jax.jit(jax.value_and_grad(lambda P, x: _epoch_like(ops, P, x), (0, 1)))
+
+    v0, (gP0, gx0) = grad(PLAIN)(P, x)
+    v1, (gP1, gx1) = grad(REVERSE)(P, x)
+    assert np.isfinite(float(v0))
+    np.testing.assert_allclose(v1, v0, rtol=1e-13)
+    np.testing.assert_allclose(gx1, gx0, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(symmetric(gP1), symmetric(gP0), rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(gP1, gP1.T, rtol=0, atol=1e-12)  # kept symmetric
+    assert float(jnp.max(jnp.abs(gP0 - gP0.T))) > 1e-3  # autodiff's is not: the check bites
+    # Under vmap too (the batched scatters and products).
+    Pb, xb = jnp.stack([P, 2 * P]), jnp.stack([x, -x])
+    gb = jax.jit(jax.vmap(jax.grad(lambda P, x: _epoch_like(REVERSE, P, x), 1)))(Pb, xb)
+    gb0 = jax.jit(jax.vmap(jax.grad(lambda P, x: _epoch_like(PLAIN, P, x), 1)))(Pb, xb)
+    np.testing.assert_allclose(gb, gb0, rtol=1e-11, atol=1e-11)

@@ -305,8 +305,9 @@ def test_closed_form_prediction_is_the_step_recursion(variant):
 
     @eqx.filter_jit
     def both(filt, state, e):
-        a = filt._propagate(state, noise.Q, e.controls, e.dt)
-        b = filt._propagate_steps(state, noise.Q, e.controls, e.dt)
+        Pvv = state.cov[:3, :3]
+        a = filt._propagate(state, Pvv, noise.Q, e.controls, e.dt)
+        b = filt._propagate_steps(state, Pvv, noise.Q, e.controls, e.dt)
         state = filt.predict(state, noise, e.controls, e.dt)
         # as an update would: the estimate moves off the pose's first estimate (FEJ's point)
         return a, b, eqx.tree_at(lambda s: s.mean, state, state.mean.at[:3].add(0.02))
@@ -327,7 +328,7 @@ def test_closed_form_prediction_is_the_step_recursion(variant):
     def pvv(q, wheelbase, propagate):  # the last state, through the bicycle's parameter
         m = eqx.tree_at(lambda m: m.wheelbase, motion, wheelbase)
         f = _filter(SteeringBias(m, 0.02), sensor, truth, variant)
-        (_, P, _), _ = getattr(f, propagate)(state, q, e.controls, e.dt)
+        (_, P, _), _ = getattr(f, propagate)(state, state.cov[:3, :3], q, e.controls, e.dt)
         return jnp.sum(P * jnp.arange(1.0, 10.0).reshape(3, 3))
 
     grad = jax.jit(jax.grad(pvv, argnums=(0, 1)), static_argnums=2)

@@ -103,6 +103,12 @@ class AbstractFilter(eqx.Module):
     def pose_estimate(self, state: PyTree) -> tuple[Float[Array, 3], Float[Array, "3 3"]]:
         """The pose estimate ``(mean, covariance)`` used for metrics."""
 
+    def pose_readout(self, state: PyTree) -> tuple[PyTree, tuple[Array, Array]]:
+        """``(state, pose_estimate(state))``, as `run_filter` reads the pose every epoch. A
+        filter whose kernels thread the state through every read (`EKFSLAM` in reverse mode)
+        returns the state to go on with. Default: `state` itself."""
+        return state, self.pose_estimate(state)
+
     @abc.abstractmethod
     def map_estimate(self, state: PyTree) -> tuple[Array, Array, Array, Array]:
         """The map ``(means (N, 2), covs (N, 2, 2), active (N,), true_ids (N,))``."""
@@ -129,6 +135,20 @@ class AbstractFilter(eqx.Module):
     def slots_needed(self, state: PyTree, meas: Measurements) -> Array:
         """How many leading slots the next update of `state` with `meas` must see."""
         raise NotImplementedError
+
+    # Reverse mode (optional): a filter may run other kernels for reverse-mode derivatives.
+    def for_reverse_mode(self) -> AbstractFilter:
+        """This filter as `run_filter` runs it for reverse-mode differentiation (a run with
+        ``checkpoint_every``): the same values, e.g. from kernels with hand-written reverse
+        rules and no forward mode. Default: itself."""
+        return self
+
+    def exposed(self, state: PyTree) -> PyTree:
+        """`state` as handed to code outside the filter's own kernels (`run_filter`'s final
+        state and saved states): its value; kernels whose reverse rules assume a structured
+        cotangent (e.g. a symmetric covariance's) restore that structure here. Default:
+        `state` itself."""
+        return state
 
     def check_data(self, data: Measurements) -> None:
         """Filter-specific eager checks of a run's `Measurements` (shapes are static), raising

@@ -114,7 +114,10 @@ def run_filter(
       segment's residuals (``O((K / c + c) n^2)``, least at ``c ~ sqrt(K)``) at the price of one
       more forward pass. A remainder ``K mod c`` is a shorter last segment (static, no padding;
       it is a second copy of the scan body, so a ``c`` that divides ``K`` compiles faster, see
-      `jaxslam.tuning.default_checkpoint`). The forward result is identical.
+      `jaxslam.tuning.default_checkpoint`). The forward result is identical. Such a run is
+      set up for reverse mode: it runs `AbstractFilter.for_reverse_mode` (`EKFSLAM`: kernels
+      with hand-written reverse rules), which need not support forward mode (``jax.jvp``
+      then fails; forward mode needs no rematerialisation: use ``None``).
 
     **Returns:** a `Trace`.
     """
@@ -126,6 +129,8 @@ def run_filter(
             f"run_filter: checkpoint_every must be a positive integer or None, got "
             f"{checkpoint_every!r}"
         )
+    if checkpoint_every is not None:
+        filt = filt.for_reverse_mode()
     dtype = data.controls.dtype
     pose0 = jnp.zeros(3, dtype) if init_pose is None else jnp.asarray(init_pose, dtype)
     cov0 = jnp.zeros((3, 3), dtype) if init_cov is None else jnp.asarray(init_cov, dtype)
@@ -155,11 +160,11 @@ def run_filter(
         state, info = f.update(state, params, meas, key=ku)
         out = {}
         if saveat.pose:
-            out["pose"] = f.pose_estimate(state)
+            state, out["pose"] = f.pose_readout(state)
         if saveat.info:
             out["info"] = info
         if saveat.state or saveat.fn is not None:  # always at the full capacity
-            full = state if f is filt else filt.resize_state(state, filt.capacity)
+            full = filt.exposed(state if f is filt else filt.resize_state(state, filt.capacity))
             if saveat.state:
                 out["state"] = full
             if saveat.fn is not None:
@@ -172,6 +177,7 @@ def run_filter(
         final, out = _scan(
             lambda state, xs: body(filt, state, xs), state0, (data, keys), K, checkpoint_every
         )
+    final = filt.exposed(final)
     result = filt.result(final)
     if throw:
         final = result.error_if(final, result != RESULTS.successful)

@@ -29,6 +29,7 @@ from ._association import (
 )
 from ._base import AbstractFilter, batch_max
 from ._jcbb import jcbb
+from ._symcov import PLAIN, REVERSE
 
 _LOG_2PI = math.log(2 * math.pi)
 # The covariance downdate P - W W^T goes in blocks of this many observations (2x as many
@@ -56,36 +57,9 @@ def _matmul3(a, b):
     return out
 
 
-@jax.custom_jvp
-def _outer_downdate(P, Wt):
-    """``P - Wt^T Wt`` for ``Wt`` ``(r, n)`` as a sum of outer products of its rows: one fused
-    pass, exactly symmetric (the products ``w_i w_j`` and ``w_j w_i`` are the same number).
-    The rows are contiguous, so the pass vectorises along them (with the gain as columns
-    ``(n, r)`` it is ~2x slower on one CPU core).
-
-    Its derivative is given as ``dP - (X + X^T)`` with ``X = Wt^T dWt``, a matrix product,
-    forward and (transposed by JAX) in reverse mode: autodiff of the sum would read the
-    cotangent twice per row of ``Wt``. The product is written so that its transpose,
-    ``Wt (P_bar + P_bar^T)``, contracts the rows of the symmetrised cotangent: with
-    ``X = dWt^T Wt`` (the same value) it contracts its columns, which XLA:CPU's batched dot
-    ran 4.5x slower (100 runs of n = 73: 1.42 ms against 0.32 ms; the whole gradient of
-    `experiments/bench_gradient.py --runs 100` 13.1 -> 12.3 s).
-    """
-    for c in range(Wt.shape[0]):
-        P = P - Wt[c][:, None] * Wt[c][None, :]
-    return P
-
-
-@_outer_downdate.defjvp
-def _outer_downdate_jvp(primals, tangents):
-    (P, Wt), (dP, dWt) = primals, tangents
-    X = Wt.T @ dWt  # not dWt.T @ Wt: see the docstring
-    return _outer_downdate(P, Wt), dP - (X + X.T)
-
-
-def _downdate(P, Wt, upd):
-    """``P - Wt^T Wt`` for the whitened gain ``Wt = L^-1 H P`` ``(2k, n)`` of ``k`` observation
-    slots, updated slots first (``upd`` sorted, the others' rows zero). Up to
+def _downdate(P, Wt, upd, kernel):
+    """``P - Wt^T Wt`` (`kernel`, a `CovarianceOps.downdate`) for the whitened gain
+    ``Wt = L^-1 H P`` ``(2k, n)`` of ``k`` observation slots, updated slots first (``upd`` sorted, the others' rows zero). Up to
     `_DOWNDATE_BLOCK` slots it is one pass; above, each block of slots is applied only if it
     holds an updated one (``lax.cond``: a long log whose scans hold a few observations in many
     padded slots pays for the observations it has, not for the padding). A pass of more rows
@@ -98,11 +72,11 @@ def _downdate(P, Wt, upd):
     Wt = jax.lax.optimization_barrier(Wt)
     k = upd.shape[0]
     if k <= _DOWNDATE_BLOCK:
-        return _outer_downdate(P, Wt)
+        return kernel(P, Wt)
     B = _DOWNDATE_BLOCK
     for start in range(0, k, B):
         Wb = Wt[2 * start : 2 * min(start + B, k)]
-        P = jax.lax.cond(upd[start], _outer_downdate, lambda P, W: P, P, Wb)
+        P = jax.lax.cond(upd[start], kernel, lambda P, W: P, P, Wb)
     return P
 
 
@@ -130,17 +104,6 @@ def _solve_leading(L, B, upd):
         return solve_block
 
     return jax.lax.switch(branch, [leading(b) for b in sizes], L, B)
-
-
-def _set_rows_and_columns(P, idx, rows):
-    """``P`` with rows ``idx`` set to `rows` ``(r, n)`` and columns ``idx`` to ``rows^T``.
-
-    The indices must be distinct (those ``>= n`` are dropped). Declaring them unique gives the
-    scatters the plain linear derivative, whose reverse mode keeps only `idx`: JAX's rule for
-    possibly repeated indices stores a mask the size of ``P`` per call, i.e. ``O(n^2)`` per
-    epoch of a differentiated run."""
-    P = P.at[idx, :].set(rows, mode="drop", unique_indices=True)
-    return P.at[:, idx].set(rows.T, mode="drop", unique_indices=True)
 
 
 class Linearization(eqx.Module):
@@ -276,6 +239,16 @@ class EKFSLAM(AbstractFilter):
     as `jaxslam.montecarlo` does); an unnamed ``vmap`` is correct but slower. Each phase is
     one more copy of the epoch in the compiled program, and a ``while_loop`` has no reverse
     mode: use blocks for forward runs (replay, Monte Carlo), not for gradients.
+
+    **Reverse mode** (`reverse_kernels`; `run_filter` turns it on for a run with
+    ``checkpoint_every``): autodiff of an epoch gives each read of a few rows of the
+    covariance its own cotangent the size of ``P`` and sums them, several passes over
+    ``n x n`` per epoch. With `reverse_kernels` the covariance is threaded through kernels
+    with hand-written reverse rules (`jaxslam.filters._symcov`): one cotangent buffer, updated
+    a few rows and columns at a time in place and kept symmetric, so that the update's product
+    with it is the one full pass. The values are the same, derivatives too (to rounding); there
+    is no forward mode (``jax.jvp`` of such a run fails: forward mode needs no
+    rematerialisation, run it with ``checkpoint_every=None``).
     """
 
     motion: AbstractMotionModel
@@ -292,6 +265,7 @@ class EKFSLAM(AbstractFilter):
     iterations: int = eqx.field(static=True)
     truth: IdealTruth | None
     blocks: tuple[int, ...] = eqx.field(static=True)
+    reverse_kernels: bool = eqx.field(static=True)
 
     def __init__(
         self,
@@ -310,6 +284,7 @@ class EKFSLAM(AbstractFilter):
         iterations: int = 1,
         truth: IdealTruth | None = None,
         blocks: int | Sequence[int] | Literal["auto"] = (),
+        reverse_kernels: bool = False,
     ):
         """**Arguments:**
 
@@ -336,6 +311,10 @@ class EKFSLAM(AbstractFilter):
           ``k`` (evenly spaced: ``ceil(capacity j / (k + 1))``, ``j = 1..k``); ``"auto"``: one
           per 64 slots, at most 7 (a small state is cheap and does not repay the compile).
           ``()`` or ``0`` (default): the whole state from the start.
+        - `reverse_kernels`: read and write the covariance through kernels with hand-written
+          reverse-mode rules (`jaxslam.filters._symcov`; the same values, no forward mode).
+          `run_filter` turns them on for a run set up for reverse mode
+          (``checkpoint_every=c``), see "Reverse mode" above.
         """
         if int(capacity) != capacity or capacity < 1:
             raise ValueError(f"EKFSLAM: capacity must be a positive integer, got {capacity!r}")
@@ -377,6 +356,7 @@ class EKFSLAM(AbstractFilter):
         self.iterations = int(iterations)
         self.truth = truth
         self.blocks = _check_blocks(blocks, self.capacity)
+        self.reverse_kernels = bool(reverse_kernels)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, capacity: int | None = None, **kwargs) -> EKFSLAM:
@@ -431,15 +411,11 @@ class EKFSLAM(AbstractFilter):
 
     def predict(self, state, params, controls, dt, *, key=None):
         Q = params.Q.astype(state.mean.dtype)
-        P = state.cov
-        (xv, Pvv, Phi), lin = self._propagate(state, Q, controls, dt)
-        Pvm = Phi @ P[:3, 3:]  # the S steps folded into one O(n) update of the cross-covariance
-        top = jnp.concatenate([symmetrize(Pvv), Pvm], axis=1)  # rows 0-2 of the new P
-        P = P.at[:3, :].set(top)
-        # The columns from the updated rows, not from `top`: XLA fuses `top`'s computation into
-        # its consumers, and a second one would read the old P after the first set had updated
-        # it in place, i.e. copy P every epoch.
-        P = P.at[:, :3].set(P[:3, :].T)
+        ops = self._cov_ops
+        P, top = ops.take_rows(state.cov, 3)
+        (xv, Pvv, Phi), lin = self._propagate(state, top[:, :3], Q, controls, dt)
+        Pvm = Phi @ top[:, 3:]  # the S steps folded into one O(n) update of the cross-covariance
+        P = ops.set_rows(P, 3, jnp.concatenate([symmetrize(Pvv), Pvm], axis=1))
         bad = ~jnp.all(jnp.isfinite(controls)) | ~jnp.all(jnp.isfinite(dt)) | jnp.any(dt < 0)
         return eqx.tree_at(
             lambda s: (s.mean, s.cov, s.bad_data, s.lin),
@@ -453,11 +429,16 @@ class EKFSLAM(AbstractFilter):
         the steps' ``F_x``, at this variant's linearisation points) that `predict` applies:
         the full-state transition is ``blockdiag(Phi, I)``."""
         Q = jnp.zeros((controls.shape[-1],) * 2, state.mean.dtype)
-        (_, _, Phi), _ = self._propagate(state, Q, controls, dt)
+        (_, _, Phi), _ = self._propagate(state, state.cov[:3, :3], Q, controls, dt)
         return Phi
 
-    def _propagate(self, state, Q, controls, dt):
-        """The epoch's new pose, ``P_vv``, composed ``Phi`` and new linearisation points.
+    @property
+    def _cov_ops(self):
+        return REVERSE if self.reverse_kernels else PLAIN
+
+    def _propagate(self, state, Pvv, Q, controls, dt):
+        """The epoch's new pose, ``P_vv`` (from `Pvv`, the current one), composed ``Phi`` and
+        new linearisation points.
 
         For a rigid motion model (`AbstractMotionModel.rigid`) every step's transition is
         ``rigid_jacobian(a_s, a_{s+1})`` between consecutive linearisation poses ``a`` (the
@@ -472,7 +453,7 @@ class EKFSLAM(AbstractFilter):
         """
         motion = self.motion
         if not motion.rigid:
-            return self._propagate_steps(state, Q, controls, dt)
+            return self._propagate_steps(state, Pvv, Q, controls, dt)
         lin = state.lin
         S = dt.shape[0]
         x0 = state.mean[:3]
@@ -494,12 +475,12 @@ class EKFSLAM(AbstractFilter):
         BQ = _matmul3(B, Q)
         noise = jnp.sum(BQ[:, :, None, :] * B[:, None, :, :], axis=(0, 3))
         Phi = rigid_jacobian(first, later[-1])
-        Pvv = _matmul3(_matmul3(Phi, state.cov[:3, :3]), Phi.T) + noise
+        Pvv = _matmul3(_matmul3(Phi, Pvv), Phi.T) + noise
         if lin is not None:  # x_{k+1|k} is the first estimate of the new pose
             lin = Linearization(pose=xv, landmarks=lin.landmarks, step=lin.step + S)
         return (xv, Pvv, Phi), lin
 
-    def _propagate_steps(self, state, Q, controls, dt):
+    def _propagate_steps(self, state, Pvv0, Q, controls, dt):
         """`_propagate` for any motion model: a scan of the epoch's steps, composing ``P_vv``
         and ``Phi`` one step at a time."""
         motion = self.motion
@@ -523,15 +504,29 @@ class EKFSLAM(AbstractFilter):
             Pvv = _matmul3(_matmul3(Fx, Pvv), Fx.T) + _matmul3(_matmul3(Fu, Q), Fu.T)
             return (xn, Pvv, _matmul3(Fx, Phi), xn, k + 1), None
 
-        P = state.cov
-        eye = jnp.eye(3, dtype=P.dtype)
+        eye = jnp.eye(3, dtype=Pvv0.dtype)
         anchor = state.mean[:3] if lin is None else lin.pose
         k0 = jnp.zeros((), jnp.int32) if lin is None else lin.step
-        init = (state.mean[:3], P[:3, :3], eye, anchor, k0)
+        init = (state.mean[:3], Pvv0, eye, anchor, k0)
         (xv, Pvv, Phi, _, k), _ = jax.lax.scan(step, init, (controls, dt))
         if lin is not None:  # x_{k+1|k} is the first estimate of the new pose
             lin = Linearization(pose=xv, landmarks=lin.landmarks, step=k)
         return (xv, Pvv, Phi), lin
+
+    # -- reverse mode (see the class docstring) ----------------------------------------------
+    def for_reverse_mode(self):
+        return dataclasses.replace(self, reverse_kernels=True)
+
+    def exposed(self, state):
+        if not self.reverse_kernels:
+            return state
+        return eqx.tree_at(lambda s: s.cov, state, REVERSE.exposed(state.cov))
+
+    def pose_readout(self, state):
+        if not self.reverse_kernels:
+            return state, self.pose_estimate(state)
+        P, top = REVERSE.take_rows(state.cov, 3)  # threaded: no covariance-sized cotangent
+        return eqx.tree_at(lambda s: s.cov, state, P), (state.mean[:3], top[:, :3])
 
     # -- leading blocks (see the class docstring) ---------------------------------------------
     def leading_blocks(self):
@@ -589,7 +584,8 @@ class EKFSLAM(AbstractFilter):
         # 1. Associate at the predicted state.
         points = self._jacobian_points(state)
         zhat, Hv, Hf = self._predict_observations(state.mean, points)
-        S = self._innovation_covariances(state.cov, Hv, Hf, R)
+        P, S = self._innovation_covariances(state.cov, Hv, Hf, R)
+        state = eqx.tree_at(lambda s: s.cov, state, P)
         nis_all, nd_all = individual_compatibility(self.sensor, z, zhat, S)
         if self.association == "jcbb":  # joint compatibility; discrete, as nearest neighbour
             assoc = jcbb(
@@ -657,13 +653,13 @@ class EKFSLAM(AbstractFilter):
 
     # -- read-outs ----------------------------------------------------------------------------
     def pose_estimate(self, state):
-        return state.mean[:3], state.cov[:3, :3]
+        return state.mean[:3], self._cov_ops.read_leading(3, state.cov)
 
     def map_estimate(self, state):
         N = self.capacity
         means = state.mean[3:].reshape(N, 2)
         idx = 3 + 2 * jnp.arange(N)[:, None] + jnp.arange(2)
-        covs = state.cov[idx[:, :, None], idx[:, None, :]]
+        covs = self._cov_ops.exposed(state.cov)[idx[:, :, None], idx[:, None, :]]
         return means, covs, state.active, state.slot_id
 
     def result(self, state):
@@ -708,15 +704,18 @@ class EKFSLAM(AbstractFilter):
         return jax.vmap(sensor, (None, 0))(xv, m), Hv, Hf
 
     def _innovation_covariances(self, P, Hv, Hf, R):
-        """``S_j = H_j P H_j^T + R`` for every slot ``j`` (O(N))."""
+        """``(P, S)``: ``S_j = H_j P H_j^T + R`` for every slot ``j`` (O(N)), and `P` to be
+        used on (`CovarianceOps`)."""
         N = self.capacity
+        ops = self._cov_ops
         idx = 3 + 2 * jnp.arange(N)[:, None] + jnp.arange(2)  # (N, 2)
-        Pvv = P[:3, :3]
-        Pvf = jnp.moveaxis(P[:3][:, idx], 1, 0)  # (N, 3, 2)
-        Pff = P[idx[:, :, None], idx[:, None, :]]  # (N, 2, 2)
+        P, top = ops.take_rows(P, 3)
+        P, Pff = ops.take_blocks(P, idx)  # (N, 2, 2)
+        Pvv = top[:, :3]
+        Pvf = jnp.moveaxis(top[:, idx], 1, 0)  # (N, 3, 2)
         cross = Hv @ Pvf @ jnp.swapaxes(Hf, -1, -2)
         S = Hv @ Pvv @ jnp.swapaxes(Hv, -1, -2) + cross + jnp.swapaxes(cross, -1, -2)
-        return symmetrize(S + Hf @ Pff @ jnp.swapaxes(Hf, -1, -2) + R)
+        return P, symmetrize(S + Hf @ Pff @ jnp.swapaxes(Hf, -1, -2) + R)
 
     def _joint_update(self, mean, cov, slots, z, upd, R, points=None):
         """One EKF update with ``k`` observations of the landmarks in ``slots`` where ``upd``;
@@ -736,12 +735,16 @@ class EKFSLAM(AbstractFilter):
         n = mean.shape[0]
         dtype = mean.dtype
         sensor = self.sensor
+        ops = self._cov_ops
         order = None
         if k > _DOWNDATE_BLOCK:  # updated slots first (`_solve_leading`, `_downdate`)
             order = jnp.argsort(~upd, stable=True)
             slots, z, upd = slots[order], z[order], upd[order]
         mask = upd[:, None, None]
         cols = 3 + 2 * slots[:, None] + jnp.arange(2)  # (k, 2)
+        cov, P_v = ops.take_rows(cov, 3)  # the vehicle's rows of P and the observed landmarks'
+        cov, P_f = ops.take_rows(cov, cols.reshape(-1))
+        P_f = P_f.reshape(k, 2, n)
         eye2 = jnp.eye(2, dtype=dtype)
         Rk = jnp.where(mask, R, eye2)  # unit blocks keep unused rows out of S and the likelihood
         R_blocks = jsl.block_diag(*Rk) if k > 1 else Rk[0]
@@ -776,8 +779,8 @@ class EKFSLAM(AbstractFilter):
             nu = jnp.where(upd[:, None], nu, 0.0)
             # H P = (P H^T)^T from the rows of P (P is symmetric): contiguous reads, and the
             # rows come out as the downdate wants them, with no transpose.
-            HP = jnp.einsum("mab,bn->man", Hv, cov[:3]) + jnp.einsum(
-                "mab,mbn->man", Hf, cov[cols]
+            HP = jnp.einsum("mab,bn->man", Hv, P_v) + jnp.einsum(
+                "mab,mbn->man", Hf, P_f
             )  # (k, 2, n)
             HPHt = jnp.einsum("man,lcn->malc", HP[:, :, :3], Hv) + jnp.einsum(
                 "malb,lcb->malc", HP[:, :, cols], Hf
@@ -804,8 +807,9 @@ class EKFSLAM(AbstractFilter):
         Hv, Hf, PHt, L, Wt, v = linearize(point)
         new_mean = corrected(Wt, v)
         if self.form == "cholesky":
-            cov = _downdate(cov, Wt, upd)
+            cov = _downdate(cov, Wt, upd, ops.downdate)
         else:  # Joseph: (I - K H) P (I - K H)^T + K R K^T, without forming I - K H
+            cov = ops.exposed(cov)
             K = jsl.solve_triangular(L, Wt, lower=True, trans="T").T  # P H^T S^-1
             A = cov - K @ PHt.T
             AHt = times_Ht(A, Hv, Hf).reshape(n, 2 * k)
@@ -819,14 +823,15 @@ class EKFSLAM(AbstractFilter):
         return new_mean, cov, loglik, white
 
     def _update_heading(self, state, heading):
-        P = state.cov
+        ops = self._cov_ops
+        P, top = ops.take_rows(state.cov, 3)
         var = jnp.asarray(self.heading_std**2, P.dtype)
-        s = P[2, 2] + var
-        p = P[:, 2]
+        p = top[2]
+        s = p[2] + var
         nu = wrap_angle(heading - state.mean[2])
         mean = state.mean + p * (nu / s)
         mean = mean.at[2].set(wrap_angle(mean[2]))
-        cov = P - jnp.outer(p, p) / s  # exactly symmetric: p_i p_j = p_j p_i
+        cov = ops.downdate(P, (p * jax.lax.rsqrt(s))[None])  # P - p p^T / s
         return eqx.tree_at(lambda s_: (s_.mean, s_.cov), state, (mean, cov))
 
     def _augment(self, state, z, assoc, ids, R, points=None):
@@ -845,7 +850,9 @@ class EKFSLAM(AbstractFilter):
         M = z.shape[0]
         sensor = self.sensor
         truth = self.truth
-        mean, cov = state.mean, state.cov
+        ops = self._cov_ops
+        mean = state.mean
+        cov, top = ops.take_rows(state.cov, 3)
         new = assoc == NEW
         if self.association == "known":
             earlier = jnp.tril(jnp.ones((M, M), bool), -1)
@@ -869,8 +876,8 @@ class EKFSLAM(AbstractFilter):
             Gv = jax.vmap(lambda m: rigid_jacobian(points[0], m)[:2])(m_lin)
         Gv = jnp.where(do[:, None, None], Gv, 0.0)
         Gz = jnp.where(do[:, None, None], Gz, 0.0)
-        rows = jnp.einsum("mab,bn->man", Gv, cov[:3, :]).reshape(2 * M, n)
-        GvPvv = jnp.einsum("mab,bc->mac", Gv, cov[:3, :3])
+        rows = jnp.einsum("mab,bn->man", Gv, top).reshape(2 * M, n)
+        GvPvv = jnp.einsum("mab,bc->mac", Gv, top[:, :3])
         D = jnp.einsum("mac,ldc->mald", GvPvv, Gv)  # (M, 2, M, 2)
         GzRGz = jnp.einsum("mab,bc,mdc->mad", Gz, R, Gz)
         D = D + jnp.einsum("mad,ml->mald", GzRGz, jnp.eye(M, dtype=D.dtype))
@@ -879,7 +886,7 @@ class EKFSLAM(AbstractFilter):
         base = jnp.where(do, 3 + 2 * slot, n + 2 * jnp.arange(M))
         idx = (base[:, None] + jnp.arange(2)).reshape(-1)
         rows = rows.at[:, idx].add(D, mode="drop")
-        cov = _set_rows_and_columns(cov, idx, rows)
+        cov = ops.set_rows(cov, idx, rows)
         mean = mean.at[idx].set(m_new.reshape(-1), mode="drop")
         active = state.active.at[slot].set(True, mode="drop")
         slot_id = state.slot_id.at[slot].set(ids, mode="drop")
