@@ -99,6 +99,12 @@ def test_tune_spec_selects_leaves(problem):
         jt.fit(filt, true, None, tune=lambda p: ())  # checked before anything runs
     with pytest.raises(ValueError, match="no wheelbase"):
         jt.tune_spec(jt.ModelParams(true.noise), wheelbase=True)
+    # A forward-mode solver cannot differentiate a run set up for reverse mode.
+    lm = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="forward mode.*jac"):
+        jt.fit(filt, true, None, solver=lm, checkpoint_every=10)
+    with pytest.raises(ValueError, match="forward mode.*autodiff_mode"):
+        jt.fit(filt, true, None, checkpoint_every=10, options={"autodiff_mode": "fwd"})
 
 
 def test_bias_wrappers_are_the_data_conventions(problem):

@@ -59,12 +59,13 @@ def _matmul3(a, b):
 
 def _downdate(P, Wt, upd, kernel):
     """``P - Wt^T Wt`` (`kernel`, a `CovarianceOps.downdate`) for the whitened gain
-    ``Wt = L^-1 H P`` ``(2k, n)`` of ``k`` observation slots, updated slots first (``upd`` sorted, the others' rows zero). Up to
-    `_DOWNDATE_BLOCK` slots it is one pass; above, each block of slots is applied only if it
-    holds an updated one (``lax.cond``: a long log whose scans hold a few observations in many
-    padded slots pays for the observations it has, not for the padding). A pass of more rows
-    is not cheaper than two: at n = 1003 XLA's fused pass of 16 outer products per entry
-    measured 2.3x (alone) to 4x (in a replay) the time of one of 8.
+    ``Wt = L^-1 H P`` ``(2k, n)`` of ``k`` observation slots, updated slots first (``upd``
+    sorted, the others' rows zero). Up to `_DOWNDATE_BLOCK` slots it is one pass; above, each
+    block of slots is applied only if it holds an updated one (``lax.cond``: a long log whose
+    scans hold a few observations in many padded slots pays for the observations it has, not
+    for the padding). A pass of more rows is not cheaper than two: at n = 1003 XLA's fused
+    pass of 16 outer products per entry measured 2.3x (alone) to 4x (in a replay) the time of
+    one of 8.
 
     ``Wt`` is materialised first (an optimisation barrier): XLA would otherwise fuse the
     elementwise (unrolled) triangular solve that makes it into the pass over ``P`` and

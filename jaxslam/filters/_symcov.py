@@ -8,7 +8,9 @@ them up: several full passes over ``n x n`` per epoch in reverse mode where the 
 one. The kernels here thread ``P`` through every access instead, so that ``P`` is used once
 and its cotangent ``P_bar`` is a single buffer that each kernel's reverse rule updates a few
 rows and columns at a time, in place; the only full pass left is the update's product
-``W P_bar``.
+``W P_bar``. (Where XLA cannot order a read before an in-place write it still copies ``P``:
+per epoch of `experiments/bench_gradient.py`'s reverse loop 2 copies, against 8 full passes
+of autodiff's.)
 
 They keep ``P_bar`` **symmetric**: ``P`` is symmetric and so is every tangent of it, so only
 the symmetric part of a cotangent matters, and these rules produce symmetric cotangents from
