@@ -191,7 +191,8 @@ def residual_bytes(f, x):
 
 def test_rematerialisation_two_loops_does_not_store_every_epoch():
     """On a two-loop run the checkpointed reverse pass stores the state only at segment
-    boundaries: no residual has one row per epoch, and the total is > 10x smaller."""
+    boundaries, the covariance as its upper triangle: no residual has one row per epoch, and
+    the total is > 10x smaller."""
     scn = js.scenarios.loop(loops=2)
     Kfull = scn.num_epochs
     assert Kfull > 2000
@@ -210,8 +211,11 @@ def test_rematerialisation_two_loops_does_not_store_every_epoch():
     c = jt.default_checkpoint(Kfull)
     n_boundaries = -(-Kfull // c)
     assert remat < plain / 10
-    # what is left is essentially the boundary covariances, O(K/c n^2)
-    assert remat < 2 * n_boundaries * n * n * 8 + 8 * Kfull * 64
+    # what is left is essentially the boundary covariances, O(K/c n^2), held packed: their
+    # upper triangles (`EKFSLAM.pack_state`), no full covariance
+    assert not any(r.shape[-2:] == (n, n) for r in res_remat if r.ndim >= 2)
+    assert any(r.shape[-1:] == (n * (n + 1) // 2,) for r in res_remat)
+    assert remat < 1.1 * n_boundaries * n * (n + 1) // 2 * 8 + 8 * Kfull * 64
 
 
 def test_whitened_residuals_are_the_nll_and_segments_change_nothing(scenario, data):

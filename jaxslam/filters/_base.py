@@ -143,6 +143,16 @@ class AbstractFilter(eqx.Module):
         rules and no forward mode. Default: itself."""
         return self
 
+    def pack_state(self, state: PyTree) -> PyTree:
+        """`state` as `run_filter` holds it between rematerialisation segments, where reverse
+        mode stores it (e.g. a symmetric covariance as its upper triangle); `unpack_state`
+        inverts it. Default: `state` itself."""
+        return state
+
+    def unpack_state(self, packed: PyTree) -> PyTree:
+        """The inverse of `pack_state`."""
+        return packed
+
     def exposed(self, state: PyTree) -> PyTree:
         """`state` as handed to code outside the filter's own kernels (`run_filter`'s final
         state and saved states): its value; kernels whose reverse rules assume a structured

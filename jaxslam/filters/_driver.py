@@ -110,7 +110,8 @@ def run_filter(
     - `checkpoint_every`: rematerialisation for reverse-mode differentiation. ``None`` (default):
       one scan, and reverse mode stores every epoch's residuals (``O(K n^2)`` for ``n``-dim
       states). An integer ``c``: the epochs are scanned in segments of ``c``, each under
-      `jax.checkpoint`, so the reverse pass stores only the state at segment boundaries plus one
+      `jax.checkpoint`, so the reverse pass stores only the state at segment boundaries (as
+      `AbstractFilter.pack_state` holds it: the EKF's covariance as its upper triangle) plus one
       segment's residuals (``O((K / c + c) n^2)``, least at ``c ~ sqrt(K)``) at the price of one
       more forward pass. A remainder ``K mod c`` is a shorter last segment (static, no padding;
       it is a second copy of the scan body, so a ``c`` that divides ``K`` compiles faster, see
@@ -175,7 +176,12 @@ def run_filter(
         final, out = _grow(filt, body, state0, (data, keys), K, blocks)
     else:
         final, out = _scan(
-            lambda state, xs: body(filt, state, xs), state0, (data, keys), K, checkpoint_every
+            lambda state, xs: body(filt, state, xs),
+            state0,
+            (data, keys),
+            K,
+            checkpoint_every,
+            (filt.pack_state, filt.unpack_state),
         )
     final = filt.exposed(final)
     result = filt.result(final)
@@ -193,23 +199,31 @@ def run_filter(
     )
 
 
-def _scan(body, init, xs, length: int, checkpoint_every: int | None):
+def _scan(body, init, xs, length: int, checkpoint_every: int | None, packing=None):
     """``lax.scan(body, init, xs)``, optionally in rematerialised segments of `checkpoint_every`
     epochs (a scan over segments whose body is a `jax.checkpoint`-ed inner scan; a remainder is
-    one more, shorter, checkpointed segment)."""
+    one more, shorter, checkpointed segment). The state between segments, which reverse mode
+    stores, is held as ``pack(state)`` (`packing` = ``(pack, unpack)``,
+    `AbstractFilter.pack_state`)."""
     if checkpoint_every is None or checkpoint_every >= length:
         return jax.lax.scan(body, init, xs)
+    pack, unpack = packing or (lambda s: s, lambda s: s)
     c = int(checkpoint_every)
     nseg, rem = divmod(length, c)
-    segment = jax.checkpoint(lambda carry, seg: jax.lax.scan(body, carry, seg), prevent_cse=False)
+
+    def run(packed, seg):
+        carry, out = jax.lax.scan(body, unpack(packed), seg)
+        return pack(carry), out
+
+    segment = jax.checkpoint(run, prevent_cse=False)
     head = jax.tree.map(lambda a: a[: nseg * c].reshape((nseg, c) + a.shape[1:]), xs)
-    carry, out = jax.lax.scan(segment, init, head)
+    carry, out = jax.lax.scan(segment, pack(init), head)
     out = jax.tree.map(lambda a: a.reshape((nseg * c,) + a.shape[2:]), out)
     if rem:
         tail = jax.tree.map(lambda a: a[nseg * c :], xs)
         carry, out_tail = segment(carry, tail)
         out = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, out_tail)
-    return carry, out
+    return unpack(carry), out
 
 
 def _grow(filt, body, state0, xs, length: int, blocks: tuple[int, ...]):

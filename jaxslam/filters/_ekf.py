@@ -523,6 +523,20 @@ class EKFSLAM(AbstractFilter):
             return state
         return eqx.tree_at(lambda s: s.cov, state, REVERSE.exposed(state.cov))
 
+    def pack_state(self, state):
+        """The covariance as its upper triangle (row by row): half the memory of the states
+        reverse mode stores between rematerialisation segments."""
+        P = self._cov_ops.exposed(state.cov)  # the triangle's cotangent, symmetrised
+        i, j = jnp.triu_indices(P.shape[-1])
+        return eqx.tree_at(lambda s: s.cov, state, P[i, j])
+
+    def unpack_state(self, packed):
+        n = packed.mean.shape[-1]
+        i, j = jnp.triu_indices(n)
+        at = jnp.zeros((n, n), jnp.int32).at[i, j].set(jnp.arange(i.shape[0], dtype=jnp.int32))
+        at = jnp.maximum(at, at.T)  # entry (i, j) of the triangle for both (i, j) and (j, i)
+        return eqx.tree_at(lambda s: s.cov, packed, packed.cov[at])
+
     def pose_readout(self, state):
         if not self.reverse_kernels:
             return state, self.pose_estimate(state)
