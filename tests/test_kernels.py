@@ -8,7 +8,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 import pytest
 
-from jaxslam._misc import SMALL_MATRIX, cholesky, solve_lower
+from jaxslam._misc import SMALL_MATRIX, cholesky, solve_lower, symmetrize
 from jaxslam.filters._symcov import PLAIN, REVERSE, plain_downdate
 
 
@@ -106,7 +106,7 @@ def _epoch_like(ops, P, x):
     P, top = ops.take_rows(P, 3)
     A = jnp.eye(3) + 0.1 * x[:9].reshape(3, 3)
     Pvv = A @ top[:, :3] @ A.T + jnp.diag(x[9:12] ** 2)
-    P = ops.set_rows(P, 3, jnp.concatenate([symmetric(Pvv), A @ top[:, 3:]], axis=1))
+    P = ops.set_rows(P, 3, jnp.concatenate([symmetrize(Pvv), A @ top[:, 3:]], axis=1))
     r = jnp.asarray([5, 6, 5, 3])  # a repeat, as masked observation slots do
     P, rows = ops.take_rows(P, r)
     P, top = ops.take_rows(P, 3)
@@ -129,10 +129,6 @@ def _epoch_like(ops, P, x):
     )
 
 
-def symmetric(A):
-    return (A + A.T) / 2
-
-
 def test_reverse_covariance_kernels_match_autodiff_of_the_plain_ones():
     """`_symcov.REVERSE` (hand-written reverse rules, symmetric cotangents) against JAX's
     autodiff of `_symcov.PLAIN` through every kernel: the same value, the same gradient w.r.t.
@@ -149,7 +145,7 @@ def test_reverse_covariance_kernels_match_autodiff_of_the_plain_ones():
     assert np.isfinite(float(v0))
     np.testing.assert_allclose(v1, v0, rtol=1e-13)
     np.testing.assert_allclose(gx1, gx0, rtol=1e-11, atol=1e-11)
-    np.testing.assert_allclose(symmetric(gP1), symmetric(gP0), rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(symmetrize(gP1), symmetrize(gP0), rtol=1e-11, atol=1e-11)
     np.testing.assert_allclose(gP1, gP1.T, rtol=0, atol=1e-12)  # kept symmetric
     assert float(jnp.max(jnp.abs(gP0 - gP0.T))) > 1e-3  # autodiff's is not: the check bites
     # Under vmap too (the batched scatters and products).

@@ -519,9 +519,7 @@ class EKFSLAM(AbstractFilter):
         return dataclasses.replace(self, reverse_kernels=True)
 
     def exposed(self, state):
-        if not self.reverse_kernels:
-            return state
-        return eqx.tree_at(lambda s: s.cov, state, REVERSE.exposed(state.cov))
+        return eqx.tree_at(lambda s: s.cov, state, self._cov_ops.exposed(state.cov))
 
     def pack_state(self, state):
         """The covariance as its upper triangle (row by row): half the memory of the states
@@ -538,9 +536,7 @@ class EKFSLAM(AbstractFilter):
         return eqx.tree_at(lambda s: s.cov, packed, packed.cov[at])
 
     def pose_readout(self, state):
-        if not self.reverse_kernels:
-            return state, self.pose_estimate(state)
-        P, top = REVERSE.take_rows(state.cov, 3)  # threaded: no covariance-sized cotangent
+        P, top = self._cov_ops.take_rows(state.cov, 3)  # threaded: no covariance-sized cotangent
         return eqx.tree_at(lambda s: s.cov, state, P), (state.mean[:3], top[:, :3])
 
     # -- leading blocks (see the class docstring) ---------------------------------------------

@@ -159,16 +159,13 @@ def _set(P, r, rows):
 def _rows_cotangent(Pbar, r):
     """The cotangent of `rows` in `set_rows` (see there) and ``Pbar`` without rows and
     columns `r`."""
-    # The rows are zeroed with `0 * G`, not a constant: a write that depends on the read is
-    # ordered after it, so XLA updates `Pbar` in place instead of copying it first. (Where
-    # `G` is not finite neither is the cotangent of `rows`.)
     if isinstance(r, int):
         G = Pbar[:r]
-        Pbar = Pbar.at[:r].set(0.0 * G).at[:, :r].set(0.0)
+        Pbar = Pbar.at[:r].set(0.0).at[:, :r].set(0.0)
         return (2.0 * G).at[:, :r].set(G[:, :r]), Pbar
     G = Pbar.at[r].get(mode="fill", fill_value=0.0)
     block = G.at[:, r].get(mode="fill", fill_value=0.0)
-    Pbar = Pbar.at[r].set(0.0 * G, mode="drop", unique_indices=True)
+    Pbar = Pbar.at[r].set(0.0, mode="drop", unique_indices=True)
     G = (2.0 * G).at[:, r].set(block, mode="drop", unique_indices=True)
     return G, Pbar.at[:, r].set(0.0, mode="drop", unique_indices=True)
 
