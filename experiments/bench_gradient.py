@@ -14,7 +14,12 @@ wheelbase, steering bias, range bias). Modes:
   (`EKFSLAM.reverse_kernels`);
 - ``reverse, remat, autodiff``: the same with JAX's autodiff of the plain kernels (the
   comparison for the hand-written rules);
-- ``reverse, no remat``: the same without checkpointing (every epoch's residuals stored).
+- ``reverse, nested remat``: two levels of segments (``default_checkpoint(K, levels=2)``,
+  ``~K^(2/3)`` epochs split in ``~K^(1/3)``): less memory, one more forward pass;
+- ``reverse, no remat``: one segment of all ``K`` epochs (``checkpoint_every=K``): the
+  hand-written rules, no rematerialisation, every epoch's residuals stored;
+- ``reverse, no remat, autodiff``: ``checkpoint_every=None``, JAX's autodiff of the plain
+  kernels with every epoch's residuals stored.
 
 Time: compile once, then the best of `--repeats` runs of each, interleaved. Memory: XLA's buffer
 assignment for the compiled executable (arguments + outputs + temporaries; the data are
@@ -38,11 +43,13 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.flatten_util  # noqa: E402
 import jax.random as jr  # noqa: E402
+import numpy as np  # noqa: E402
 
 import jaxslam as js  # noqa: E402
 import jaxslam.tuning as jt  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
+AUTODIFF = ("reverse, no remat, autodiff", "reverse, remat, autodiff")  # references, in order
 
 
 def main(argv=None):
@@ -55,7 +62,14 @@ def main(argv=None):
     p.add_argument(
         "--modes",
         nargs="+",
-        default=["forward", "reverse, remat", "reverse, remat, autodiff", "reverse, no remat"],
+        default=[
+            "forward",
+            "reverse, remat",
+            "reverse, remat, autodiff",
+            "reverse, nested remat",
+            "reverse, no remat",
+            "reverse, no remat, autodiff",
+        ],
         help='modes to time; "forward" is always included',
     )
     p.add_argument(
@@ -74,11 +88,13 @@ def main(argv=None):
     x0, unravel = jax.flatten_util.ravel_pytree(params)
     K = scn.num_epochs
     c = jt.default_checkpoint(K)
+    nested = jt.default_checkpoint(K, levels=2)
     options = {} if args.xla_defaults else js.filter_compiler_options()
     print(
         f"{jax.devices()[0].device_kind}, {os.cpu_count()} cores, float64: {args.runs} runs x "
         f"{K} epochs, {args.association} association, capacity {filt.capacity} "
-        f"(state {3 + 2 * filt.capacity}), remat segment {c}, compiler options {options}"
+        f"(state {3 + 2 * filt.capacity}), remat segment {c} (nested {nested}), compiler options "
+        f"{options}"
     )
 
     def nll(x, d, ce, f=filt):
@@ -100,7 +116,9 @@ def main(argv=None):
         "reverse, remat, autodiff": jax.jit(
             jax.value_and_grad(lambda x, d: nll(x, d, "auto", plain))
         ),
-        "reverse, no remat": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, None))),
+        "reverse, nested remat": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, nested))),
+        "reverse, no remat": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, K))),
+        "reverse, no remat, autodiff": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, None))),
     }
     compiled, rows = {}, {}
     wanted = ["forward"] + [m for m in args.modes if m != "forward"]
@@ -128,7 +146,7 @@ def main(argv=None):
             rows[name]["seconds"].append(time.perf_counter() - t0)
     base = rows["forward"]
     print(
-        f"{'mode':<20} {'compile s':>9} {'run s':>8} {'x fwd':>6} {'peak MB':>8} {'x fwd':>6} "
+        f"{'mode':<28} {'compile s':>9} {'run s':>8} {'x fwd':>6} {'peak MB':>8} {'x fwd':>6} "
         f"{'temp MB':>8}"
     )
     for name, r in rows.items():
@@ -136,19 +154,22 @@ def main(argv=None):
         r["time_ratio"] = r["best_seconds"] / min(base["seconds"])
         r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
         print(
-            f"{name:<20} {r['compile_seconds']:>9.1f} {r['best_seconds']:>8.3f} "
+            f"{name:<28} {r['compile_seconds']:>9.1f} {r['best_seconds']:>8.3f} "
             f"{r['time_ratio']:>6.2f} {r['peak_bytes'] / 1e6:>8.1f} {r['memory_ratio']:>6.2f} "
             f"{r['temp_bytes'] / 1e6:>8.1f}"
         )
-    if "reverse, remat" in compiled:
-        g = jax.tree.leaves(compiled["reverse, remat"](x0, data)[1])
-        print("gradient finite:", all(bool(jax.numpy.all(jax.numpy.isfinite(a))) for a in g))
-        if "reverse, remat, autodiff" in compiled:
-            g0 = jax.tree.leaves(compiled["reverse, remat, autodiff"](x0, data)[1])
-            diff = max(
-                float(jax.numpy.max(jax.numpy.abs(a - b) / jax.numpy.abs(b))) for a, b in zip(g, g0)
-            )
-            print(f"hand-written reverse rules vs autodiff: max relative difference {diff:.1e}")
+    grads = {k: jax.tree.leaves(fn(x0, data)[1]) for k, fn in compiled.items() if k != "forward"}
+    if grads:
+        print(
+            "gradients finite:",
+            all(bool(np.all(np.isfinite(a))) for g in grads.values() for a in g),
+        )
+        ref = next(k for k in (*AUTODIFF, *grads) if k in grads)
+        for k, g in grads.items():
+            if k != ref:
+                diff = max(float(np.max(np.abs(a - b) / np.abs(b))) for a, b in zip(g, grads[ref]))
+                rows[k]["max_relative_difference_to_" + ref.replace(", ", "_")] = diff
+                print(f"{k} vs {ref}: max relative difference {diff:.1e}")
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "bench_gradient.json"), "w", encoding="utf-8") as fh:
         json.dump(
@@ -158,6 +179,7 @@ def main(argv=None):
                 "association": args.association,
                 "capacity": filt.capacity,
                 "checkpoint_every": c,
+                "checkpoint_every_nested": list(nested),
                 "cores": os.cpu_count(),
                 "compiler_options": options,
                 "modes": rows,

@@ -277,15 +277,27 @@ def _batch(data):
     return meas, truth
 
 
-def default_checkpoint(num_epochs: int) -> int:
-    """The rematerialisation segment for ``K`` epochs: about ``sqrt(K)``, which minimises the
-    reverse pass's memory (``K/c`` boundary states plus ``c`` epochs of residuals).
+def default_checkpoint(num_epochs: int, levels: int = 1) -> int | tuple[int, ...]:
+    """The rematerialisation segment for ``K`` epochs (`run_filter`'s `checkpoint_every`).
 
-    A divisor of ``K`` within a factor 2 of ``sqrt(K)`` is preferred (the one with the least
-    ``K/c + c``): a remainder segment is a second copy of the scan body and roughly doubles the
-    compile time. Otherwise ``ceil(sqrt(K))`` with a remainder.
+    ``levels=1``: about ``sqrt(K)``, which minimises the reverse pass's memory for one level
+    (``K/c`` boundary states plus ``c`` epochs of residuals) at the price of one more forward
+    pass. A divisor of ``K`` within a factor 2 of ``sqrt(K)`` is preferred (the one with the
+    least ``K/c + c``): a remainder segment is a second copy of the scan body and roughly
+    doubles the compile time. Otherwise ``ceil(sqrt(K))`` with a remainder.
+
+    ``levels=L > 1``: nested segments ``(c_1, ..., c_L)``, ``c_i = s^(L + 1 - i)`` with
+    ``s ~ K^(1/(L+1))`` (each a multiple of the next, so only the outermost level has a
+    remainder), so that reverse mode stores ``~ L K^(1/(L+1))`` boundary states plus
+    ``c_L ~ K^(1/(L+1))`` epochs of residuals, at the price of ``L`` forward passes more than
+    none (each segment of a level is rerun to rebuild the boundaries of the next).
     """
     K = int(num_epochs)
+    if int(levels) != levels or levels < 1:
+        raise ValueError(f"default_checkpoint: levels must be a positive integer, got {levels!r}")
+    if levels > 1:
+        step = max(2, round(K ** (1 / (levels + 1))))
+        return tuple(step ** (levels + 1 - i) for i in range(1, levels + 1))
     if K < 4:
         return max(K, 1)
     r = math.sqrt(K)
@@ -359,7 +371,7 @@ def innovation_nll(
     *,
     init_pose: ArrayLike | None = None,
     init_cov: ArrayLike | None = None,
-    checkpoint_every: int | None | str = "auto",
+    checkpoint_every: int | tuple[int, ...] | None | str = "auto",
 ) -> Float[Array, ""]:
     """The negative innovation log-likelihood ``-sum_k log N(nu_k; 0, S_k)`` of a run (the
     prediction-error decomposition of ``-log p(z_1:K | u_1:K, params)``, up to the EKF's
@@ -381,7 +393,8 @@ def innovation_nll(
     - `data`: `Measurements` or `SimData`, one run ``(K, ...)`` or a batch ``(runs, K, ...)``.
     - `init_pose`, `init_cov`: as for `run_filter` (default: zero pose, zero covariance).
     - `checkpoint_every`: the rematerialisation segment of `run_filter` (``"auto"``:
-      `default_checkpoint`, about ``sqrt(K)``; ``None``: none). It sets the run up for reverse
+      `default_checkpoint`, about ``sqrt(K)``; a tuple: nested segments, less memory, e.g.
+      ``default_checkpoint(K, levels=2)``; ``None``: none). It sets the run up for reverse
       mode (memory, time; the same values): with it there is no forward mode (``jax.jvp``,
       ``jax.jacfwd``), which needs ``None``.
 
@@ -407,7 +420,7 @@ def particle_nll(
     key: PRNGKeyArray,
     init_pose: ArrayLike | None = None,
     init_cov: ArrayLike | None = None,
-    checkpoint_every: int | None | str = "auto",
+    checkpoint_every: int | tuple[int, ...] | None | str = "auto",
 ) -> Float[Array, ""]:
     """The negative log of a particle filter's marginal-likelihood estimate
     ``-log p^(z_1:K)`` (`FastSLAM`: ``sum_k log sum_i W_i w_i``), averaged over the runs of a
@@ -442,7 +455,7 @@ def pose_loss(
     heading_weight: float = 1.0,
     init_pose: ArrayLike | None = None,
     init_cov: ArrayLike | None = None,
-    checkpoint_every: int | None | str = "auto",
+    checkpoint_every: int | tuple[int, ...] | None | str = "auto",
 ) -> Float[Array, ""]:
     """Supervised: the mean squared pose error ``e_x^2 + e_y^2 + heading_weight e_phi^2``
     (m^2; `heading_weight` in m^2/rad^2) over the epochs and runs. Arguments as
@@ -467,7 +480,7 @@ def nees_loss(
     *,
     init_pose: ArrayLike | None = None,
     init_cov: ArrayLike | None = None,
-    checkpoint_every: int | None | str = "auto",
+    checkpoint_every: int | tuple[int, ...] | None | str = "auto",
 ) -> Float[Array, ""]:
     """Supervised NEES calibration: ``mean_k (log ANEES_k - log 3)^2``, where ``ANEES_k`` is the
     pose NEES of epoch ``k`` averaged over the runs (3 dof: a consistent filter has
@@ -495,7 +508,7 @@ def loss_terms(
     heading_weight: float = 1.0,
     init_pose: ArrayLike | None = None,
     init_cov: ArrayLike | None = None,
-    checkpoint_every: int | None | str = "auto",
+    checkpoint_every: int | tuple[int, ...] | None | str = "auto",
 ) -> dict[str, Float[Array, ""]]:
     """`innovation_nll`, `pose_loss` and `nees_loss` (keys ``"nll"``, ``"pose"``, ``"nees"``)
     from one filter pass over `data` (`SimData`). Arguments as those functions."""
@@ -523,7 +536,7 @@ def innovation_residuals(
     *,
     init_pose: ArrayLike | None = None,
     init_cov: ArrayLike | None = None,
-    checkpoint_every: int | None | str = None,
+    checkpoint_every: int | tuple[int, ...] | None | str = None,
 ) -> tuple[Float[Array, " r"], Float[Array, ""]]:
     """Residuals ``r`` whose half squared norm is `innovation_nll` plus a constant, for
     least-squares solvers (Levenberg-Marquardt on whitened innovations).
@@ -703,7 +716,7 @@ def fit(
     throw: bool = False,
     init_pose: ArrayLike | None = None,
     init_cov: ArrayLike | None = None,
-    checkpoint_every: int | None | str = "auto",
+    checkpoint_every: int | tuple[int, ...] | None | str = "auto",
     heading_weight: float = 1.0,
     options: dict[str, Any] | None = None,
     progress: Callable[[int, float], None] | None = None,

@@ -152,22 +152,26 @@ def test_update_gradients_finite_at_degenerate_slots(association, mode, reverse)
 
 
 @pytest.mark.parametrize(
-    "kwargs",
+    "kwargs, ce",
     [
-        dict(association="nn", update_mode="sequential", heading_sensor=True),
-        pytest.param(dict(association="known", form="joseph"), marks=pytest.mark.slow),
-        pytest.param(dict(association="nn", linearization="fej"), marks=pytest.mark.slow),
-        pytest.param(dict(association="known", linearization="ideal"), marks=pytest.mark.slow),
-        pytest.param(dict(association="nn", iterations=2), marks=pytest.mark.slow),
-        pytest.param(dict(association="jcbb"), marks=pytest.mark.slow),
+        # nested segments: 40 = 3 * 12 + 4, 12 = 2 * 5 + 2, and the tail 4 < 5 unsegmented
+        (dict(association="nn", update_mode="sequential", heading_sensor=True), (12, 5)),
+        pytest.param(dict(association="known", form="joseph"), "auto", marks=pytest.mark.slow),
+        pytest.param(dict(association="nn", linearization="fej"), "auto", marks=pytest.mark.slow),
+        pytest.param(
+            dict(association="known", linearization="ideal"), "auto", marks=pytest.mark.slow
+        ),
+        pytest.param(dict(association="nn", iterations=2), "auto", marks=pytest.mark.slow),
+        pytest.param(dict(association="jcbb"), "auto", marks=pytest.mark.slow),
     ],
-    ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()),
+    ids=lambda v: ",".join(f"{k}={x}" for k, x in v.items()) if isinstance(v, dict) else str(v),
 )
-def test_reverse_kernels_give_the_autodiff_gradient(scenario, data, kwargs):
+def test_reverse_kernels_give_the_autodiff_gradient(scenario, data, kwargs, ce):
     """A run set up for reverse mode (checkpoint_every: `EKFSLAM.reverse_kernels`, the
-    covariance's hand-written reverse rules) against plain autodiff of the same losses
-    (checkpoint_every=None), for the filter's variants: the same values and Jacobians. (The
-    batch Cholesky update is covered by `test_gradients_match_finite_differences`.)"""
+    covariance's hand-written reverse rules; one level of segments or nested ones) against
+    plain autodiff of the same losses (checkpoint_every=None), for the filter's variants: the
+    same values and Jacobians. (The batch Cholesky update is covered by
+    `test_gradients_match_finite_differences`.)"""
     filt = js.EKFSLAM.from_scenario(scenario, capacity=CAPACITY, **kwargs)
     x0, unravel = jax.flatten_util.ravel_pytree(params0(filt, scenario))
 
@@ -177,22 +181,27 @@ def test_reverse_kernels_give_the_autodiff_gradient(scenario, data, kwargs):
         return v, v
 
     plain, v_plain = jax.jit(jax.jacrev(lambda x: losses(x, None), has_aux=True))(x0)
-    reverse, v_rev = jax.jit(jax.jacrev(lambda x: losses(x, "auto"), has_aux=True))(x0)
+    reverse, v_rev = jax.jit(jax.jacrev(lambda x: losses(x, ce), has_aux=True))(x0)
     np.testing.assert_allclose(v_rev, v_plain, rtol=1e-12)
     assert np.all(np.isfinite(plain)) and np.all(np.abs(plain) > 0)
     np.testing.assert_allclose(reverse, plain, rtol=1e-9, atol=1e-12)
 
 
-def residual_bytes(f, x):
-    """Bytes of the residuals reverse mode stores (from the traced VJP; nothing is run)."""
+def residual_bytes(f, x, inputs=()):
+    """Bytes of the residuals reverse mode stores (from the traced VJP; nothing is run), less
+    those that are `inputs` themselves (the data, which the VJP holds but XLA does not copy;
+    told apart by shape and dtype)."""
     res = jax.eval_shape(lambda x: jax.tree.leaves(jax.vjp(f, x)[1]), x)
+    held = {(a.shape, a.dtype) for a in jax.tree.leaves(inputs)}
+    res = [r for r in res if (r.shape, r.dtype) not in held]
     return sum(int(np.prod(r.shape)) * r.dtype.itemsize for r in res), res
 
 
 def test_rematerialisation_two_loops_does_not_store_every_epoch():
     """On a two-loop run the checkpointed reverse pass stores the state only at segment
-    boundaries, the covariance as its upper triangle: no residual has one row per epoch, and
-    the total is > 10x smaller."""
+    boundaries, the covariance as its upper triangle: no residual has one row per epoch, no
+    copy of the data is stored, and the total is > 10x smaller; nested segments store only the
+    outer boundaries."""
     scn = js.scenarios.loop(loops=2)
     Kfull = scn.num_epochs
     assert Kfull > 2000
@@ -200,12 +209,13 @@ def test_rematerialisation_two_loops_does_not_store_every_epoch():
     filt = js.EKFSLAM.from_scenario(scn, association="known")
     noise = scn.noise()
     n = 3 + 2 * filt.capacity
-    plain, res_plain = residual_bytes(
-        lambda p: jt.innovation_nll(filt, p, d, checkpoint_every=None), noise
-    )
-    remat, res_remat = residual_bytes(
-        lambda p: jt.innovation_nll(filt, p, d, checkpoint_every="auto"), noise
-    )
+
+    def stored(ce):
+        f = lambda p: jt.innovation_nll(filt, p, d, checkpoint_every=ce)  # noqa: E731
+        return residual_bytes(f, noise, inputs=d.measurements)
+
+    plain, res_plain = stored(None)
+    remat, res_remat = stored("auto")
     assert any(Kfull in r.shape for r in res_plain)  # without: per-epoch residuals
     assert not any(Kfull in r.shape for r in res_remat)
     c = jt.default_checkpoint(Kfull)
@@ -216,11 +226,19 @@ def test_rematerialisation_two_loops_does_not_store_every_epoch():
     assert not any(r.shape[-2:] == (n, n) for r in res_remat if r.ndim >= 2)
     assert any(r.shape[-1:] == (n * (n + 1) // 2,) for r in res_remat)
     assert remat < 1.1 * n_boundaries * n * (n + 1) // 2 * 8 + 8 * Kfull * 64
+    # the segments read their epochs' data in place: no copy of it, (K/c, c, ...), is stored
+    assert not any(r.shape[:1] == (Kfull // c,) and c in r.shape[1:] for r in res_remat)
+    # nested segments store only the outer boundaries (the inner ones are rebuilt)
+    c1, c2 = jt.default_checkpoint(Kfull, levels=2)
+    assert c1 == c2 * c2 and c2 == round(Kfull ** (1 / 3))
+    nested, _ = stored((c1, c2))
+    assert nested < 1.1 * -(-Kfull // c1) * (n * (n + 1) // 2 + n) * 8 < remat / 3
 
 
 def test_whitened_residuals_are_the_nll_and_segments_change_nothing(scenario, data):
     """0.5 |r|^2 - nll is a constant (the least-squares and likelihood problems coincide), and
-    a segmented scan with a remainder (40 = 6 * 6 + 4) computes the same as one scan."""
+    a segmented scan with a remainder (40 = 6 * 6 + 4), or nested segments, computes the same
+    as one scan; malformed segments are refused."""
     filt = js.EKFSLAM.from_scenario(scenario, capacity=CAPACITY, association="known")
     p = params0(filt, scenario)
     f = jax.jit(lambda p: jt.innovation_residuals(filt, p, data, checkpoint_every=None))
@@ -235,7 +253,12 @@ def test_whitened_residuals_are_the_nll_and_segments_change_nothing(scenario, da
     c1, c2 = 0.5 * jnp.sum(r1**2) - nll1, 0.5 * jnp.sum(r2**2) - nll2
     assert abs(float(nll1 - nll2)) > 1.0
     np.testing.assert_allclose(c1, c2, rtol=0, atol=1e-8 * abs(float(nll1)))
-    with pytest.raises(ValueError, match="checkpoint_every"):
-        js.run_filter(
-            filt, p.noise, jax.tree.map(lambda a: a[0], data.measurements), checkpoint_every=0
-        )
+    # nested segments, with remainders at both levels
+    h = jax.jit(lambda p: jt.innovation_residuals(filt, p, data, checkpoint_every=(12, 5)))
+    r1c, nll1c = h(p)
+    np.testing.assert_allclose(r1c, r1, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(nll1c, nll1, rtol=1e-12)
+    one = jax.tree.map(lambda a: a[0], data.measurements)
+    for bad in (0, (), (6, 0), 2.5, True, "6"):
+        with pytest.raises(ValueError, match="checkpoint_every"):
+            js.run_filter(filt, p.noise, one, checkpoint_every=bad)

@@ -1,7 +1,8 @@
 """The package's XLA compile options (`jaxslam.filter_compiler_options`): what a filter
 compiled with them computes is what it computes without them, an XLA that does not know an
 option gets none, and asking for them is left to the first compile (importing the package
-does not start JAX's backend)."""
+does not start JAX's backend). And what XLA makes of the driver: a vmapped run reads the data
+in place."""
 
 import subprocess
 import sys
@@ -37,6 +38,24 @@ def test_options_do_not_change_what_a_filter_computes():
     np.testing.assert_array_equal(plain[-1], tuned[-1])  # the same associations
     for a, b in zip(plain[:-1], tuned[:-1]):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+
+
+def test_a_vmapped_run_makes_no_copy_of_the_data():
+    """`run_filter` indexes each epoch's inputs in place: under vmap, a scan over the data
+    would first move the runs axis behind the epochs axis, a copy of all of it (the compiled
+    program's temporaries were 1.4x the data; they are the covariances and little else)."""
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
+    scn = js.Scenario.from_dict({**js.scenarios.loop().config, "landmarks": lm, "waypoints": wp})
+    filt = js.EKFSLAM.from_scenario(scn, association="nn")
+    data = jax.vmap(lambda k: js.simulate(k, scn, scn.noise()))(jr.split(jr.key(3), 8))
+    none = js.SaveAt(pose=False, info=False)
+
+    def run(meas):
+        return js.run_filter(filt, scn.noise(), meas, saveat=none, throw=False).final_state.mean
+
+    memory = jax.jit(jax.vmap(run)).lower(data.measurements).compile().memory_analysis()
+    assert memory.argument_size_in_bytes > 600_000  # the data: 352 epochs x 8 runs
+    assert memory.temp_size_in_bytes < 0.5 * memory.argument_size_in_bytes
 
 
 def test_an_option_this_xla_lacks_gives_no_options(monkeypatch):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -9,6 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
+import numpy as np
 from jaxtyping import Array, PRNGKeyArray, PyTree
 
 from .._solution import RESULTS
@@ -91,7 +93,7 @@ def run_filter(
     key: PRNGKeyArray | None = None,
     saveat: SaveAt = SaveAt(),
     throw: bool = True,
-    checkpoint_every: int | None = None,
+    checkpoint_every: int | tuple[int, ...] | None = None,
 ) -> Trace:
     """Run a filter over a sequence of measurement epochs with one ``lax.scan``.
 
@@ -115,22 +117,20 @@ def run_filter(
       segment's residuals (``O((K / c + c) n^2)``, least at ``c ~ sqrt(K)``) at the price of one
       more forward pass. A remainder ``K mod c`` is a shorter last segment (static, no padding;
       it is a second copy of the scan body, so a ``c`` that divides ``K`` compiles faster, see
-      `jaxslam.tuning.default_checkpoint`). The forward result is identical. Such a run is
-      set up for reverse mode: it runs `AbstractFilter.for_reverse_mode` (`EKFSLAM`: kernels
+      `jaxslam.tuning.default_checkpoint`). A tuple ``(c1, c2, ...)`` nests the segments:
+      each segment of ``c1`` epochs is scanned in checkpointed segments of ``c2``, and so on,
+      so reverse mode stores ``K / c1 + c1 / c2 + ...`` boundaries plus ``c_last`` epochs of
+      residuals (less memory, e.g. ``O(K^(1/3))`` states for two levels) at the price of one
+      more forward pass per level. The forward result is identical. Such a run is set up for
+      reverse mode: it runs `AbstractFilter.for_reverse_mode` (`EKFSLAM`: kernels
       with hand-written reverse rules), which need not support forward mode (``jax.jvp``
       then fails; forward mode needs no rematerialisation: use ``None``).
 
     **Returns:** a `Trace`.
     """
     check_measurements(filt, data)
-    if checkpoint_every is not None and (
-        int(checkpoint_every) != checkpoint_every or checkpoint_every < 1
-    ):
-        raise ValueError(
-            f"run_filter: checkpoint_every must be a positive integer or None, got "
-            f"{checkpoint_every!r}"
-        )
-    if checkpoint_every is not None:
+    levels = _levels(checkpoint_every)
+    if levels:
         filt = filt.for_reverse_mode()
     dtype = data.controls.dtype
     pose0 = jnp.zeros(3, dtype) if init_pose is None else jnp.asarray(init_pose, dtype)
@@ -180,7 +180,7 @@ def run_filter(
             state0,
             (data, keys),
             K,
-            checkpoint_every,
+            levels,
             (filt.pack_state, filt.unpack_state),
         )
     final = filt.exposed(final)
@@ -199,31 +199,59 @@ def run_filter(
     )
 
 
-def _scan(body, init, xs, length: int, checkpoint_every: int | None, packing=None):
-    """``lax.scan(body, init, xs)``, optionally in rematerialised segments of `checkpoint_every`
+def _scan(body, init, xs, length: int, levels: tuple[int, ...], packing=None):
+    """``lax.scan(body, init, xs)``, optionally in rematerialised segments of ``levels[0]``
     epochs (a scan over segments whose body is a `jax.checkpoint`-ed inner scan; a remainder is
-    one more, shorter, checkpointed segment). The state between segments, which reverse mode
-    stores, is held as ``pack(state)`` (`packing` = ``(pack, unpack)``,
-    `AbstractFilter.pack_state`)."""
-    if checkpoint_every is None or checkpoint_every >= length:
-        return jax.lax.scan(body, init, xs)
+    one more, shorter, checkpointed segment), each of them in turn scanned in segments of
+    ``levels[1]``, and so on (`run_filter`'s `checkpoint_every`). The state between segments,
+    which reverse mode stores, is held as ``pack(state)`` (`packing` = ``(pack, unpack)``,
+    `AbstractFilter.pack_state`). Each epoch's inputs are indexed in `xs` in place: scanning
+    over `xs` would, under vmap, first move the runs axis of all the data behind the epochs
+    axis (a copy of the data), and a segment's slice of them would be stored for reverse mode.
+    """
+    if levels and levels[0] >= length:
+        return _scan(body, init, xs, length, levels[1:], packing)
+    if not levels:
+        return jax.lax.scan(lambda s, k: body(s, _epoch(xs, k)), init, jnp.arange(length))
     pack, unpack = packing or (lambda s: s, lambda s: s)
-    c = int(checkpoint_every)
+    c, inner = levels[0], levels[1:]
     nseg, rem = divmod(length, c)
 
-    def run(packed, seg):
-        carry, out = jax.lax.scan(body, unpack(packed), seg)
+    def segment(packed, start, n):
+        """Epochs ``start, ..., start + n - 1``, their inputs sliced from `xs` (loop-invariant)
+        inside the checkpoint."""
+        seg = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, n), xs)
+        carry, out = _scan(body, unpack(packed), seg, n, inner, packing)
         return pack(carry), out
 
-    segment = jax.checkpoint(run, prevent_cse=False)
-    head = jax.tree.map(lambda a: a[: nseg * c].reshape((nseg, c) + a.shape[1:]), xs)
-    carry, out = jax.lax.scan(segment, pack(init), head)
+    segment = jax.checkpoint(segment, prevent_cse=False, static_argnums=(2,))
+    carry, out = jax.lax.scan(lambda p, i: segment(p, i * c, c), pack(init), jnp.arange(nseg))
     out = jax.tree.map(lambda a: a.reshape((nseg * c,) + a.shape[2:]), out)
     if rem:
-        tail = jax.tree.map(lambda a: a[nseg * c :], xs)
-        carry, out_tail = segment(carry, tail)
+        carry, out_tail = segment(carry, nseg * c, rem)
         out = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, out_tail)
     return unpack(carry), out
+
+
+def _epoch(xs, k):
+    """The inputs of epoch `k`."""
+    return jax.tree.map(lambda a: a[k], xs)
+
+
+def _levels(checkpoint_every) -> tuple[int, ...]:
+    """`run_filter`'s `checkpoint_every` as a tuple of segment lengths, outermost first."""
+    if checkpoint_every is None:
+        return ()
+    many = isinstance(checkpoint_every, (tuple, list))
+    levels = tuple(checkpoint_every) if many else (checkpoint_every,)
+    if not levels or any(
+        isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 1 for c in levels
+    ):
+        raise ValueError(
+            "run_filter: checkpoint_every must be None, a positive integer or a non-empty "
+            f"tuple of them, got {checkpoint_every!r}"
+        )
+    return tuple(int(c) for c in levels)
 
 
 def _grow(filt, body, state0, xs, length: int, blocks: tuple[int, ...]):
@@ -232,7 +260,7 @@ def _grow(filt, body, state0, xs, length: int, blocks: tuple[int, ...]):
     (`AbstractFilter.slots_needed`; the largest over the batch when the runs axis is named
     `RUN_AXIS`), then hands the state on, padded, to the next; the last is the full capacity.
     Per-epoch outputs are written into arrays of length `length`."""
-    at = lambda k: jax.tree.map(lambda a: a[k], xs)  # noqa: E731
+    at = functools.partial(_epoch, xs)
     out_shape = jax.eval_shape(lambda s, x: body(filt, s, x)[1], state0, at(0))
     out = jax.tree.map(lambda sd: jnp.zeros((length,) + sd.shape, sd.dtype), out_shape)
     k = jnp.zeros((), jnp.int32)
