@@ -29,6 +29,11 @@ _CPU_FILTER_OPTIONS = {
 # not compile them faster and runs them ~2 % slower).
 SIMULATOR_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
+# How `jaxslam.montecarlo` compiles the per-run statistics of a chunk (NEES, ATE, map RMSE,
+# ...): a few passes over the chunk's trajectories once per chunk, where the compile is the
+# cost (level 0: 0.33 s instead of 0.71 s for 500 runs of the embedded scenario).
+METRICS_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+
 
 @functools.cache
 def _accepted(platform: str, items: tuple[tuple[str, Any], ...]) -> bool:

@@ -22,7 +22,7 @@ from jaxtyping import PRNGKeyArray
 from . import metrics
 from ._io import write_json, write_npz
 from ._solution import RESULTS, result_name
-from ._xla import SIMULATOR_COMPILER_OPTIONS, filter_compiler_options
+from ._xla import METRICS_COMPILER_OPTIONS, SIMULATOR_COMPILER_OPTIONS, filter_compiler_options
 from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt, run_filter
 from .models import NoiseParams
 from .sim import Scenario, simulate
@@ -184,7 +184,7 @@ def _filter_chunk(filt_static, scn_static, dyn, keys, data):
 
     def one(key, data):
         k_filt = jr.split(key)[1]  # [0] simulated the run
-        trace = run_filter(
+        return run_filter(
             filt,
             params,
             data.measurements,
@@ -193,6 +193,16 @@ def _filter_chunk(filt_static, scn_static, dyn, keys, data):
             saveat=SaveAt(pose=True, info=True),
             throw=False,
         )
+
+    return jax.vmap(one, axis_name=RUN_AXIS)(keys, data)
+
+
+def _metrics_chunk(filt_static, scn_static, dyn, trace, data):
+    filt_dyn, _, scn_dyn = dyn
+    filt = eqx.combine(filt_dyn, filt_static)
+    scenario = eqx.combine(scn_dyn, scn_static)
+
+    def one(trace, data):
         m = run_metrics(filt, trace, data, scenario)
         means, covs, active, ids = filt.map_estimate(trace.final_state)
         example = {
@@ -206,7 +216,7 @@ def _filter_chunk(filt_static, scn_static, dyn, keys, data):
         }
         return m, example
 
-    m, ex = jax.vmap(one, axis_name=RUN_AXIS)(keys, data)
+    m, ex = jax.vmap(one)(trace, data)
     return m, jax.tree.map(lambda a: a[0], ex)
 
 
@@ -275,8 +285,8 @@ def montecarlo(
 ) -> MonteCarloResult:
     """Run a Monte Carlo study: ``runs`` independent simulations of `scenario`, each filtered.
 
-    Simulation, and filtering with the per-run metrics, are two compiled, vmapped functions
-    (the simulated runs stay on their devices), applied to chunks of `chunk_size` runs so that
+    Simulation, filtering and the per-run metrics are three compiled, vmapped functions (the
+    simulated runs and traces stay on their devices), applied to chunks of `chunk_size` runs so that
     memory stays bounded; run ``i`` uses
     ``jax.random.split(key, runs)[i]`` whatever the chunking, so results do not depend on it.
     Runs whose filter failed (non-finite values, capacity exceeded, ...) are flagged in
@@ -343,8 +353,9 @@ def montecarlo(
     mesh = jax.sharding.Mesh(np.asarray(devices), ("runs",))
     run_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    # Two programs per chunk, the simulator's and the filter's (with the metrics), so that each
-    # is compiled with the options that suit it; the simulated runs stay on their devices.
+    # Three programs per chunk, the simulator's, the filter's and the per-run metrics', so that
+    # each is compiled with the options that suit it (and two compile at once, on two
+    # threads); the simulated runs and the filter's traces stay on their devices.
     sim_fn = jax.jit(
         lambda scn_dyn, keys: _simulate_chunk(scn_static, sim_noise, scn_dyn, keys),
         in_shardings=(replicated, run_sharding),
@@ -353,21 +364,30 @@ def montecarlo(
     filter_fn = jax.jit(
         lambda dyn, keys, data: _filter_chunk(filt_static, scn_static, dyn, keys, data),
         in_shardings=(replicated, run_sharding, run_sharding),
+        out_shardings=run_sharding,
+    )
+    metrics_fn = jax.jit(
+        lambda dyn, trace, data: _metrics_chunk(filt_static, scn_static, dyn, trace, data),
+        in_shardings=(replicated, run_sharding, run_sharding),
     )
     compile_seconds = 0.0
     if todo:
         t0 = time.perf_counter()
         k = jax.device_put(_pad_runs(keys[:chunk_size], batch), run_sharding)
         sim_lowered = sim_fn.lower(scn_dyn, k)
-        # XLA compiles with the GIL released: the simulator compiles on a thread while this
-        # one lowers and compiles the filter (the main job's compile: 6.9 -> 6.1 s on 2 cores).
+        # XLA compiles with the GIL released: the simulator's program, then the metrics',
+        # compile on a thread while this one lowers and compiles the filter's.
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
             sim_compiled = pool.submit(_compile, sim_lowered, SIMULATOR_COMPILER_OPTIONS)
-            filter_chunk = _compile(
-                filter_fn.lower(dyn, k, sim_lowered.out_info),
-                filter_compiler_options(devices[0].platform),
+            filter_lowered = filter_fn.lower(dyn, k, sim_lowered.out_info)
+            metrics_compiled = pool.submit(
+                _compile,
+                metrics_fn.lower(dyn, filter_lowered.out_info, sim_lowered.out_info),
+                METRICS_COMPILER_OPTIONS,
             )
+            filter_chunk = _compile(filter_lowered, filter_compiler_options(devices[0].platform))
             simulate_chunk = sim_compiled.result()
+            metrics_chunk = metrics_compiled.result()
         compile_seconds = time.perf_counter() - t0
 
     acc = _Accumulator(runs, scenario.num_epochs)
@@ -380,7 +400,8 @@ def montecarlo(
         else:
             k = _pad_runs(keys[start:stop], batch)  # same shapes: no recompilation
             k = jax.device_put(k, run_sharding)
-            m, ex = filter_chunk(dyn, k, simulate_chunk(scn_dyn, k))
+            data = simulate_chunk(scn_dyn, k)
+            m, ex = metrics_chunk(dyn, filter_chunk(dyn, k, data), data)
             m = jax.tree.map(lambda a: np.asarray(a)[: stop - start], m)
             ex = jax.tree.map(np.asarray, ex) if start == 0 else None
             chunk = _reduce_chunk(m, ex)

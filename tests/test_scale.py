@@ -320,9 +320,9 @@ def test_a_repeated_study_reuses_its_compiled_program(tmp_path):
     c_fresh = run(params=other, seed=1)
     np.testing.assert_array_equal(c.anees_pose, c_fresh.anees_pose)
     assert not np.array_equal(c.anees_pose, a.anees_pose)
-    assert len(mc._COMPILED) == 2  # the simulator's program and the filter's
+    assert len(mc._COMPILED) == 3  # the simulator's program, the filter's and the metrics'
     d = run(sim_noise=other)
-    assert len(mc._COMPILED) == 3  # the simulator's noise changed its program only
+    assert len(mc._COMPILED) == 4  # the simulator's noise changed its program only
     assert not np.array_equal(d.anees_pose, a.anees_pose)
 
 
