@@ -23,7 +23,8 @@ from . import metrics
 from ._io import write_json, write_npz
 from ._solution import RESULTS, result_name
 from ._xla import METRICS_COMPILER_OPTIONS, SIMULATOR_COMPILER_OPTIONS, filter_compiler_options
-from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt, run_filter
+from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt
+from .filters._driver import run_filter_unjitted
 from .models import NoiseParams
 from .sim import Scenario, simulate
 
@@ -184,7 +185,7 @@ def _filter_chunk(filt_static, scn_static, dyn, keys, data):
 
     def one(key, data):
         k_filt = jr.split(key)[1]  # [0] simulated the run
-        return run_filter(
+        return run_filter_unjitted(
             filt,
             params,
             data.measurements,

@@ -82,7 +82,6 @@ def check_measurements(filt: AbstractFilter, data: Measurements) -> None:
     filt.check_data(data)
 
 
-@eqx.filter_jit
 def run_filter(
     filt: AbstractFilter,
     params: NoiseParams,
@@ -197,6 +196,13 @@ def run_filter(
         final_state=final,
         result=result,
     )
+
+
+# The function itself, for callers that trace it inside their own jit under vmap
+# (`jaxslam.montecarlo`'s chunk program), where the nested jit would only be traced once more
+# by vmap's batching rule (0.1 s of the main job's lowering).
+run_filter_unjitted = run_filter
+run_filter = eqx.filter_jit(run_filter)
 
 
 def _scan(body, init, xs, length: int, levels: tuple[int, ...], packing=None):
