@@ -230,8 +230,11 @@ _COMPILED_LOCK = threading.Lock()  # programs are compiled on two threads (`mont
 
 def _compile(lowered, options: dict[str, Any] | None = None):
     """``lowered.compile(options)``, reusing the executable of an identical program compiled
-    earlier in this process (a repeated study costs its lowering, not XLA's compilation)."""
-    text = lowered.as_text() + repr(sorted((options or {}).items()))
+    earlier in this process (a repeated study costs its lowering, not XLA's compilation). The
+    program's argument structure is part of the key: two studies whose filters differ only in
+    static fields the program does not read (the metrics' of ``blocks=()`` and ``(12,)``)
+    lower to the same text, but an executable only takes the pytree it was compiled for."""
+    text = lowered.as_text() + repr(lowered.in_tree) + repr(sorted((options or {}).items()))
     key = hashlib.sha256(text.encode()).hexdigest()
     with _COMPILED_LOCK:
         if key in _COMPILED:

@@ -294,8 +294,8 @@ def test_killed_study_resumes_to_the_same_result(tmp_path):
 def test_a_repeated_study_reuses_its_compiled_program(tmp_path):
     """`js.montecarlo` keeps the executables of this process keyed by the lowered program: the
     same study again (or with other filter noise or keys, which are arguments) reuses one; a
-    change that alters the program (the simulator's noise is a constant of it) compiles anew.
-    Results are what a fresh compilation gives."""
+    change that alters the program (the simulator's noise is a constant of it) or the
+    arguments' structure compiles anew. Results are what a fresh compilation gives."""
     import importlib
 
     import equinox as eqx
@@ -324,6 +324,12 @@ def test_a_repeated_study_reuses_its_compiled_program(tmp_path):
     d = run(sim_noise=other)
     assert len(mc._COMPILED) == 4  # the simulator's noise changed its program only
     assert not np.array_equal(d.anees_pose, a.anees_pose)
+    # a filter differing only in a static field the metrics do not read (its leading blocks)
+    # lowers the metrics' program to the same text, but that executable takes other pytrees
+    grown = js.EKFSLAM.from_scenario(scn, association="known", blocks=1)
+    e = js.montecarlo(grown, noise, scn, runs=4, key=jr.key(0))
+    assert len(mc._COMPILED) == 6  # its filter's program and its metrics'
+    np.testing.assert_allclose(e.anees_pose, a.anees_pose, rtol=1e-9)
 
 
 def test_default_chunks_keep_cpu_filter_states_in_cache(webmap):
