@@ -21,35 +21,31 @@ wheelbase, steering bias, range bias). Modes:
 - ``reverse, no remat, autodiff``: ``checkpoint_every=None``, JAX's autodiff of the plain
   kernels with every epoch's residuals stored.
 
-Time: compile once, then the best of `--repeats` runs of each, interleaved. Memory: XLA's buffer
+The measurement is `jaxslam.bench.gradient_cost` (also a row of ``jaxslam bench``). Time:
+compile once, then the best of `--repeats` runs of each, interleaved. Memory: XLA's buffer
 assignment for the compiled executable (arguments + outputs + temporaries; the data are
 arguments, not constants), i.e. the peak the computation itself needs, not the process RSS.
 Compiled with `js.filter_compiler_options()`, as `jaxslam.tuning.fit` compiles (`--xla-defaults`:
-without). Writes ``bench_gradient.json`` into `--out`.
+without). Every gradient is checked against the first autodiff mode timed. Writes
+``bench_gradient.json`` into `--out`.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import pathlib
-import time
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.flatten_util  # noqa: E402
-import jax.random as jr  # noqa: E402
-import numpy as np  # noqa: E402
-
 import jaxslam as js  # noqa: E402
 import jaxslam.tuning as jt  # noqa: E402
+from jaxslam.bench import GRADIENT_MODES, gradient_cost  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
-AUTODIFF = ("reverse, no remat, autodiff", "reverse, remat, autodiff")  # references, in order
 
 
 def main(argv=None):
@@ -62,14 +58,8 @@ def main(argv=None):
     p.add_argument(
         "--modes",
         nargs="+",
-        default=[
-            "forward",
-            "reverse, remat",
-            "reverse, remat, autodiff",
-            "reverse, nested remat",
-            "reverse, no remat",
-            "reverse, no remat, autodiff",
-        ],
+        default=["forward", *GRADIENT_MODES],
+        choices=["forward", *GRADIENT_MODES],
         help='modes to time; "forward" is always included',
     )
     p.add_argument(
@@ -82,94 +72,38 @@ def main(argv=None):
     args = p.parse_args(argv)
 
     scn = js.data.load_webmap(args.data, loops=args.loops)
-    filt = js.EKFSLAM.from_scenario(scn, association=args.association)
-    data = jt.simulate_runs(jr.key(0), scn, args.runs, steering_bias=0.01)
-    params = jt.ModelParams.from_filter(filt, scn.noise())
-    x0, unravel = jax.flatten_util.ravel_pytree(params)
     K = scn.num_epochs
-    c = jt.default_checkpoint(K)
-    nested = jt.default_checkpoint(K, levels=2)
     options = {} if args.xla_defaults else js.filter_compiler_options()
     print(
         f"{jax.devices()[0].device_kind}, {os.cpu_count()} cores, float64: {args.runs} runs x "
-        f"{K} epochs, {args.association} association, capacity {filt.capacity} "
-        f"(state {3 + 2 * filt.capacity}), remat segment {c} (nested {nested}), compiler options "
-        f"{options}"
+        f"{K} epochs, {args.association} association, remat segment "
+        f"{jt.default_checkpoint(K)} (nested {jt.default_checkpoint(K, levels=2)}), compiler "
+        f"options {options}"
     )
-
-    def nll(x, d, ce, f=filt):
-        return jt.innovation_nll(f, unravel(x), d, checkpoint_every=ce)
-
-    class AutodiffKernels(type(filt)):
-        """The filter as run with checkpoint_every, but with its plain kernels."""
-
-        def for_reverse_mode(self):
-            return self
-
-    plain = AutodiffKernels(
-        **{f.name: getattr(filt, f.name) for f in dataclasses.fields(filt) if f.init}
+    rows = gradient_cost(
+        scn,
+        args.runs,
+        args.modes,
+        association=args.association,
+        repeats=args.repeats,
+        compiler_options=options,
     )
-
-    modes = {
-        "forward": jax.jit(lambda x, d: nll(x, d, "auto")),
-        "reverse, remat": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, "auto"))),
-        "reverse, remat, autodiff": jax.jit(
-            jax.value_and_grad(lambda x, d: nll(x, d, "auto", plain))
-        ),
-        "reverse, nested remat": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, nested))),
-        "reverse, no remat": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, K))),
-        "reverse, no remat, autodiff": jax.jit(jax.value_and_grad(lambda x, d: nll(x, d, None))),
-    }
-    compiled, rows = {}, {}
-    wanted = ["forward"] + [m for m in args.modes if m != "forward"]
-    unknown = sorted(set(wanted) - set(modes))
-    if unknown:
-        raise SystemExit(f"unknown modes {unknown}; choose from {sorted(modes)}")
-    modes = {k: modes[k] for k in wanted}
-    for name, fn in modes.items():
-        t0 = time.perf_counter()
-        compiled[name] = fn.lower(x0, data).compile(compiler_options=options)
-        ma = compiled[name].memory_analysis()
-        mem = ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
-        rows[name] = {
-            "compile_seconds": time.perf_counter() - t0,
-            "temp_bytes": int(ma.temp_size_in_bytes),
-            "argument_bytes": int(ma.argument_size_in_bytes),
-            "peak_bytes": int(mem),
-            "seconds": [],
-        }
-        jax.block_until_ready(compiled[name](x0, data))  # warm up
-    for _ in range(args.repeats):
-        for name, fn in compiled.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(x0, data))
-            rows[name]["seconds"].append(time.perf_counter() - t0)
-    base = rows["forward"]
     print(
         f"{'mode':<28} {'compile s':>9} {'run s':>8} {'x fwd':>6} {'peak MB':>8} {'x fwd':>6} "
         f"{'temp MB':>8}"
     )
     for name, r in rows.items():
-        r["best_seconds"] = min(r["seconds"])
-        r["time_ratio"] = r["best_seconds"] / min(base["seconds"])
-        r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
         print(
-            f"{name:<28} {r['compile_seconds']:>9.1f} {r['best_seconds']:>8.3f} "
+            f"{name:<28} {r['compile_seconds']:>9.1f} {r['seconds']:>8.3f} "
             f"{r['time_ratio']:>6.2f} {r['peak_bytes'] / 1e6:>8.1f} {r['memory_ratio']:>6.2f} "
             f"{r['temp_bytes'] / 1e6:>8.1f}"
         )
-    grads = {k: jax.tree.leaves(fn(x0, data)[1]) for k, fn in compiled.items() if k != "forward"}
-    if grads:
-        print(
-            "gradients finite:",
-            all(bool(np.all(np.isfinite(a))) for g in grads.values() for a in g),
-        )
-        ref = next(k for k in (*AUTODIFF, *grads) if k in grads)
-        for k, g in grads.items():
-            if k != ref:
-                diff = max(float(np.max(np.abs(a - b) / np.abs(b))) for a, b in zip(g, grads[ref]))
-                rows[k]["max_relative_difference_to_" + ref.replace(", ", "_")] = diff
-                print(f"{k} vs {ref}: max relative difference {diff:.1e}")
+    for name, r in rows.items():
+        if "reference" in r and r["reference"] != name:
+            print(
+                f"{name} vs {r['reference']}: max relative difference "
+                f"{r['max_relative_difference']:.1e}, finite: {r['finite']}"
+            )
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "bench_gradient.json"), "w", encoding="utf-8") as fh:
         json.dump(
@@ -177,9 +111,6 @@ def main(argv=None):
                 "runs": args.runs,
                 "epochs": K,
                 "association": args.association,
-                "capacity": filt.capacity,
-                "checkpoint_every": c,
-                "checkpoint_every_nested": list(nested),
                 "cores": os.cpu_count(),
                 "compiler_options": options,
                 "modes": rows,

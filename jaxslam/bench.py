@@ -10,6 +10,7 @@ from jaxslam import bench, scenarios
 rows = bench.montecarlo_rates(scenarios.loop(), runs=[1, 100])
 cold_warm = bench.fresh_process_compile(runs=10)  # jaxslam montecarlo in two new processes
 row = bench.capacity_row(scenarios.loop(), capacity=100, runs=100, epochs=50)
+cost = bench.gradient_cost(scenarios.loop(), runs=10)  # gradient vs forward, time and memory
 rows = bench.dynamax_rates(scenarios.loop(), runs=[1, 100])  # needs jaxslam[bench]
 ```
 
@@ -21,6 +22,7 @@ with dynamax's generic EKF (`dynamax_rates`, `KnownMapEKF`) needs the benchmark-
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -47,9 +49,11 @@ from .montecarlo import default_chunk_size, montecarlo
 from .sim import Measurements, Scenario, simulate, simulate_epoch
 
 __all__ = [
+    "GRADIENT_MODES",
     "KnownMapEKF",
     "capacity_row",
     "dynamax_rates",
+    "gradient_cost",
     "montecarlo_rates",
     "pass_bandwidth",
 ]
@@ -115,6 +119,118 @@ def montecarlo_rates(
             }
         )
     return out
+
+
+# `gradient_cost`'s modes: the `checkpoint_every` each differentiates with (a function of K)
+# and whether the EKF's hand-written reverse rules run (False: JAX's autodiff of its plain
+# kernels, the comparison for the rules).
+GRADIENT_MODES = {
+    "reverse, remat": (lambda K: "auto", True),
+    "reverse, remat, autodiff": (lambda K: "auto", False),
+    "reverse, nested remat": (lambda K: _nested(K), True),
+    "reverse, no remat": (lambda K: K, True),
+    "reverse, no remat, autodiff": (lambda K: None, False),
+}
+_GRADIENT_REFERENCES = ("reverse, no remat, autodiff", "reverse, remat, autodiff")
+
+
+def _nested(K):
+    from .tuning import default_checkpoint
+
+    return default_checkpoint(K, levels=2)
+
+
+def gradient_cost(
+    scenario: Scenario,
+    runs: int = 10,
+    modes: Sequence[str] = ("reverse, remat", "reverse, nested remat"),
+    *,
+    association: str = "known",
+    repeats: int = 3,
+    compiler_options: dict[str, Any] | None = None,
+    seed: int = 0,
+) -> dict[str, dict[str, Any]]:
+    """Time and peak memory of one gradient of the innovation NLL (`jaxslam.tuning.
+    innovation_nll`, w.r.t. all seven `ModelParams` leaves, ``jax.value_and_grad``) against one
+    forward pass of the same study (`runs` simulated runs of `scenario`, EKF-SLAM), for each of
+    `modes` (`GRADIENT_MODES`). Each is compiled once (default options:
+    `filter_compiler_options`, as `jaxslam.tuning.fit` compiles), then timed best of `repeats`,
+    interleaved. Memory: XLA's buffer assignment for the compiled call (arguments + outputs +
+    temporaries), the peak the computation itself needs. Every gradient is compared with the
+    first autodiff mode present (else the first mode): ``max_relative_difference``.
+
+    **Returns:** ``{mode: row}`` with ``"forward"`` first; each row has `compile_seconds`,
+    `seconds` (best), `peak_bytes`, `temp_bytes`, `argument_bytes`, `time_ratio` and
+    `memory_ratio` (against the forward), `checkpoint_every`.
+    """
+    import jax.flatten_util
+
+    from . import tuning as jt
+
+    unknown = sorted(set(modes) - set(GRADIENT_MODES) - {"forward"})
+    if unknown:
+        raise ValueError(
+            f"gradient_cost: unknown modes {unknown}; choose from {list(GRADIENT_MODES)}"
+        )
+    filt = EKFSLAM.from_scenario(scenario, association=association)
+    plain = _PlainKernels(
+        **{f.name: getattr(filt, f.name) for f in dataclasses.fields(filt) if f.init}
+    )
+    data = jt.simulate_runs(jr.key(seed), scenario, runs, steering_bias=0.01)
+    x0, unravel = jax.flatten_util.ravel_pytree(jt.ModelParams.from_filter(filt, scenario.noise()))
+    K = scenario.num_epochs
+    options = filter_compiler_options() if compiler_options is None else compiler_options
+
+    def nll(f, ce):
+        return lambda x, d: jt.innovation_nll(f, unravel(x), d, checkpoint_every=ce)
+
+    fns = {"forward": (jax.jit(nll(filt, "auto")), "auto")}
+    for m in (m for m in modes if m != "forward"):
+        ce, rules = GRADIENT_MODES[m][0](K), GRADIENT_MODES[m][1]
+        fns[m] = (jax.jit(jax.value_and_grad(nll(filt if rules else plain, ce))), ce)
+    rows, compiled = {}, {}
+    for m, (fn, ce) in fns.items():
+        t0 = time.perf_counter()
+        compiled[m] = fn.lower(x0, data).compile(compiler_options=options)
+        ma = compiled[m].memory_analysis()
+        jax.block_until_ready(compiled[m](x0, data))  # warm up
+        rows[m] = {
+            "checkpoint_every": list(ce) if isinstance(ce, tuple) else ce,
+            "compile_seconds": time.perf_counter() - t0,
+            "peak_bytes": int(
+                ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
+            ),
+            "temp_bytes": int(ma.temp_size_in_bytes),
+            "argument_bytes": int(ma.argument_size_in_bytes),
+            "seconds": float("inf"),
+        }
+    for _ in range(repeats):
+        for m, c in compiled.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(c(x0, data))
+            rows[m]["seconds"] = min(rows[m]["seconds"], time.perf_counter() - t0)
+    base = rows["forward"]
+    for r in rows.values():
+        r["time_ratio"] = r["seconds"] / base["seconds"]
+        r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
+    grads = {m: jax.tree.leaves(c(x0, data)[1]) for m, c in compiled.items() if m != "forward"}
+    if grads:
+        ref = next(m for m in (*_GRADIENT_REFERENCES, *grads) if m in grads)
+        for m, g in grads.items():
+            rows[m]["finite"] = all(bool(np.all(np.isfinite(a))) for a in g)
+            rows[m]["reference"] = ref
+            rows[m]["max_relative_difference"] = max(
+                float(np.max(np.abs(a - b) / np.abs(b))) for a, b in zip(g, grads[ref])
+            )
+    return rows
+
+
+class _PlainKernels(EKFSLAM):
+    """`EKFSLAM` that keeps its plain kernels in a run set up for reverse mode (JAX's autodiff
+    of them, the comparison for the hand-written reverse rules)."""
+
+    def for_reverse_mode(self):
+        return self
 
 
 def fresh_process_compile(runs: int, cli_args: Sequence[str] = ()) -> dict[str, float]:

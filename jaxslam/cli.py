@@ -642,6 +642,14 @@ def cmd_bench(args) -> int:
     from . import __version__, bench
     from ._io import write_json
 
+    unknown = sorted(set(args.gradient_modes) - set(bench.GRADIENT_MODES))
+    if unknown:
+        raise SystemExit(
+            f"jaxslam: error: unknown --gradient-modes {unknown}; choose from "
+            f"{list(bench.GRADIENT_MODES)}"
+        )
+    if args.gradient_runs < 0:
+        raise SystemExit(f"jaxslam: error: --gradient-runs must be >= 0, got {args.gradient_runs}")
     # In-process compile times are first compiles: no persistent cache (not even one set
     # through JAX_COMPILATION_CACHE_DIR); `fresh_process_compile` measures the cache.
     jax.config.update("jax_enable_compilation_cache", False)
@@ -710,6 +718,20 @@ def cmd_bench(args) -> int:
                 f"{r['dynamax_run_epochs_per_second']:>11,.0f} {r['ratio_dynamax']:>6.1f} "
                 + (f"{same:>11,.0f} {r['ratio_dynamax_same_size']:>6.1f}" if same else "")
             )
+    grad = None
+    if args.gradient_runs:
+        grad = bench.gradient_cost(scenario, args.gradient_runs, args.gradient_modes)
+        print(
+            f"Gradient of the innovation NLL against the forward pass ({args.gradient_runs} "
+            f"runs x {scenario.num_epochs} epochs, known association, seven parameters):"
+        )
+        print(f"{'mode':<24} {'compile s':>9} {'run s':>8} {'x':>6} {'XLA peak MB':>11} {'x':>6}")
+        for name, r in grad.items():
+            print(
+                f"{name:<24} {r['compile_seconds']:>9.2f} {r['seconds']:>8.3f} "
+                f"{r['time_ratio']:>6.2f} {r['peak_bytes'] / 2**20:>11.1f} "
+                f"{r['memory_ratio']:>6.2f}"
+            )
     out = {
         "jaxslam_version": __version__,
         "device": {"platform": device.platform, "kind": device.device_kind},
@@ -721,6 +743,7 @@ def cmd_bench(args) -> int:
         "main_job_new_process": fresh,
         "capacity_scaling": rows,
         "dynamax": dyn,
+        "gradient": grad,
     }
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "bench.json"), out)
@@ -877,6 +900,20 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--capacity", type=int, nargs="+", default=[35, 100, 300, 1000])
     be.add_argument("--capacity-runs", type=int, nargs="+", default=[1, 100])
     be.add_argument("--epochs", type=int, default=50, help="epochs of the capacity study")
+    be.add_argument(
+        "--gradient-runs",
+        type=int,
+        default=10,
+        help="runs of the gradient-vs-forward row (jaxslam.bench.gradient_cost; 0 skips it)",
+    )
+    be.add_argument(
+        "--gradient-modes",
+        nargs="+",
+        default=["reverse, remat", "reverse, nested remat"],
+        help="how the gradient row differentiates: any of jaxslam.bench.GRADIENT_MODES ('reverse, "
+        "remat', 'reverse, remat, autodiff', 'reverse, nested remat', 'reverse, no remat', "
+        "'reverse, no remat, autodiff')",
+    )
     be.add_argument("--float32", action="store_true", help="compute in float32")
     be.add_argument(
         "--dynamax",

@@ -218,11 +218,22 @@ def test_bench_writes_a_complete_report(tmp_path, blocks):
     cfg.write_text(json.dumps({"landmarks": lm.tolist(), "waypoints": wp.tolist()}))
     out = tmp_path / "bench"
     argv = ["bench", "--config", str(cfg), "--runs", "2", "--capacity", "8", "--blocks", *blocks]
-    fresh = len(blocks) > 1  # the two new processes (~20 s) in the slow tier only
-    argv += [] if fresh else ["--no-fresh-process"]
+    # the two new processes (~20 s) and the gradient row (two gradient compiles) in the slow
+    # tier only
+    slow = len(blocks) > 1
+    argv += ["--gradient-runs", "2"] if slow else ["--no-fresh-process", "--gradient-runs", "0"]
     assert main([*argv, "--capacity-runs", "3", "--epochs", "4", "--out", str(out)]) == 0
     b = json.loads((out / "bench.json").read_text())
-    if fresh:
+    if slow:  # gradient vs forward: one level of segments and nested ones, the same gradient
+        g = b["gradient"]
+        assert list(g) == ["forward", "reverse, remat", "reverse, nested remat"]
+        nested = g["reverse, nested remat"]
+        assert nested["reference"] == "reverse, remat" and nested["finite"]
+        assert nested["max_relative_difference"] < 1e-9
+        assert all(r["time_ratio"] > 1 and r["memory_ratio"] > 1 for r in list(g.values())[1:])
+    else:
+        assert b["gradient"] is None
+    if slow:
         f = b["main_job_new_process"]
         assert f["runs"] == 2
         assert f["empty_cache_compile_seconds"] > 0 and f["warm_cache_compile_seconds"] > 0
