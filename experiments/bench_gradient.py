@@ -99,7 +99,7 @@ def main(argv=None):
             f"{r['temp_bytes'] / 1e6:>8.1f}"
         )
     for name, r in rows.items():
-        if "reference" in r and r["reference"] != name:
+        if "reference" in r:
             print(
                 f"{name} vs {r['reference']}: max relative difference "
                 f"{r['max_relative_difference']:.1e}, finite: {r['finite']}"

@@ -125,19 +125,19 @@ def montecarlo_rates(
 # and whether the EKF's hand-written reverse rules run (False: JAX's autodiff of its plain
 # kernels, the comparison for the rules).
 GRADIENT_MODES = {
-    "reverse, remat": (lambda K: "auto", True),
-    "reverse, remat, autodiff": (lambda K: "auto", False),
-    "reverse, nested remat": (lambda K: _nested(K), True),
+    "reverse, remat": (lambda K: _segments(K, 1), True),
+    "reverse, remat, autodiff": (lambda K: _segments(K, 1), False),
+    "reverse, nested remat": (lambda K: _segments(K, 2), True),
     "reverse, no remat": (lambda K: K, True),
     "reverse, no remat, autodiff": (lambda K: None, False),
 }
 _GRADIENT_REFERENCES = ("reverse, no remat, autodiff", "reverse, remat, autodiff")
 
 
-def _nested(K):
+def _segments(K, levels):
     from .tuning import default_checkpoint
 
-    return default_checkpoint(K, levels=2)
+    return default_checkpoint(K, levels=levels)
 
 
 def gradient_cost(
@@ -157,7 +157,7 @@ def gradient_cost(
     `filter_compiler_options`, as `jaxslam.tuning.fit` compiles), then timed best of `repeats`,
     interleaved. Memory: XLA's buffer assignment for the compiled call (arguments + outputs +
     temporaries), the peak the computation itself needs. Every gradient is compared with the
-    first autodiff mode present (else the first mode): ``max_relative_difference``.
+    first autodiff mode present (else the first mode): `reference`, ``max_relative_difference``.
 
     **Returns:** ``{mode: row}`` with ``"forward"`` first; each row has `compile_seconds`,
     `seconds` (best), `peak_bytes`, `temp_bytes`, `argument_bytes`, `time_ratio` and
@@ -184,7 +184,8 @@ def gradient_cost(
     def nll(f, ce):
         return lambda x, d: jt.innovation_nll(f, unravel(x), d, checkpoint_every=ce)
 
-    fns = {"forward": (jax.jit(nll(filt, "auto")), "auto")}
+    c = _segments(K, 1)  # the forward pass of the same call as the default gradient's
+    fns = {"forward": (jax.jit(nll(filt, c)), c)}
     for m in (m for m in modes if m != "forward"):
         ce, rules = GRADIENT_MODES[m][0](K), GRADIENT_MODES[m][1]
         fns[m] = (jax.jit(jax.value_and_grad(nll(filt if rules else plain, ce))), ce)
@@ -218,10 +219,11 @@ def gradient_cost(
         ref = next(m for m in (*_GRADIENT_REFERENCES, *grads) if m in grads)
         for m, g in grads.items():
             rows[m]["finite"] = all(bool(np.all(np.isfinite(a))) for a in g)
-            rows[m]["reference"] = ref
-            rows[m]["max_relative_difference"] = max(
-                float(np.max(np.abs(a - b) / np.abs(b))) for a, b in zip(g, grads[ref])
-            )
+            if m != ref:
+                rows[m]["reference"] = ref
+                rows[m]["max_relative_difference"] = max(
+                    float(np.max(np.abs(a - b) / np.abs(b))) for a, b in zip(g, grads[ref])
+                )
     return rows
 
 

@@ -732,6 +732,12 @@ def cmd_bench(args) -> int:
                 f"{r['time_ratio']:>6.2f} {r['peak_bytes'] / 2**20:>11.1f} "
                 f"{r['memory_ratio']:>6.2f}"
             )
+        for name, r in grad.items():
+            if "reference" in r:
+                print(
+                    f"  {name} against {r['reference']}: gradients agree to "
+                    f"{r['max_relative_difference']:.1e} relative"
+                )
     out = {
         "jaxslam_version": __version__,
         "device": {"platform": device.platform, "kind": device.device_kind},
