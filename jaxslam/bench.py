@@ -206,15 +206,15 @@ def gradient_cost(
             "seconds": float("inf"),
         }
     for _ in range(repeats):
-        for m, c in compiled.items():
+        for m, fn in compiled.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(c(x0, data))
+            jax.block_until_ready(fn(x0, data))
             rows[m]["seconds"] = min(rows[m]["seconds"], time.perf_counter() - t0)
     base = rows["forward"]
     for r in rows.values():
         r["time_ratio"] = r["seconds"] / base["seconds"]
         r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
-    grads = {m: jax.tree.leaves(c(x0, data)[1]) for m, c in compiled.items() if m != "forward"}
+    grads = {m: jax.tree.leaves(fn(x0, data)[1]) for m, fn in compiled.items() if m != "forward"}
     if grads:
         ref = next(m for m in (*_GRADIENT_REFERENCES, *grads) if m in grads)
         for m, g in grads.items():

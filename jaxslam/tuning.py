@@ -295,6 +295,7 @@ def default_checkpoint(num_epochs: int, levels: int = 1) -> int | tuple[int, ...
     K = int(num_epochs)
     if int(levels) != levels or levels < 1:
         raise ValueError(f"default_checkpoint: levels must be a positive integer, got {levels!r}")
+    levels = int(levels)
     if levels > 1:
         step = max(2, round(K ** (1 / (levels + 1))))
         return tuple(step ** (levels + 1 - i) for i in range(1, levels + 1))

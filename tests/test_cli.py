@@ -224,7 +224,11 @@ def test_bench_writes_a_complete_report(tmp_path, blocks):
     argv += ["--gradient-runs", "2"] if slow else ["--no-fresh-process", "--gradient-runs", "0"]
     assert main([*argv, "--capacity-runs", "3", "--epochs", "4", "--out", str(out)]) == 0
     b = json.loads((out / "bench.json").read_text())
-    if slow:  # gradient vs forward: one level of segments and nested ones, the same gradient
+    if slow:
+        f = b["main_job_new_process"]
+        assert f["runs"] == 2
+        assert f["empty_cache_compile_seconds"] > 0 and f["warm_cache_compile_seconds"] > 0
+        # gradient vs forward: one level of segments and nested ones, the same gradient
         g = b["gradient"]
         assert list(g) == ["forward", "reverse, remat", "reverse, nested remat"]
         nested = g["reverse, nested remat"]
@@ -232,13 +236,7 @@ def test_bench_writes_a_complete_report(tmp_path, blocks):
         assert nested["max_relative_difference"] < 1e-9
         assert all(r["time_ratio"] > 1 and r["memory_ratio"] > 1 for r in list(g.values())[1:])
     else:
-        assert b["gradient"] is None
-    if slow:
-        f = b["main_job_new_process"]
-        assert f["runs"] == 2
-        assert f["empty_cache_compile_seconds"] > 0 and f["warm_cache_compile_seconds"] > 0
-    else:
-        assert b["main_job_new_process"] is None
+        assert b["main_job_new_process"] is None and b["gradient"] is None
     rows = b["montecarlo"]
     assert len(rows) == len(blocks)
     for mc in rows:
