@@ -43,7 +43,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jaxslam as js  # noqa: E402
 import jaxslam.tuning as jt  # noqa: E402
-from jaxslam.bench import GRADIENT_MODES, gradient_cost  # noqa: E402
+from jaxslam.bench import GRADIENT_MODES, gradient_cost, gradient_table  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -88,22 +88,7 @@ def main(argv=None):
         repeats=args.repeats,
         compiler_options=options,
     )
-    print(
-        f"{'mode':<28} {'compile s':>9} {'run s':>8} {'x fwd':>6} {'peak MB':>8} {'x fwd':>6} "
-        f"{'temp MB':>8}"
-    )
-    for name, r in rows.items():
-        print(
-            f"{name:<28} {r['compile_seconds']:>9.1f} {r['seconds']:>8.3f} "
-            f"{r['time_ratio']:>6.2f} {r['peak_bytes'] / 1e6:>8.1f} {r['memory_ratio']:>6.2f} "
-            f"{r['temp_bytes'] / 1e6:>8.1f}"
-        )
-    for name, r in rows.items():
-        if "reference" in r:
-            print(
-                f"{name} vs {r['reference']}: max relative difference "
-                f"{r['max_relative_difference']:.1e}, finite: {r['finite']}"
-            )
+    print("\n".join(gradient_table(rows)))
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "bench_gradient.json"), "w", encoding="utf-8") as fh:
         json.dump(

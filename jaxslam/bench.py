@@ -11,6 +11,7 @@ rows = bench.montecarlo_rates(scenarios.loop(), runs=[1, 100])
 cold_warm = bench.fresh_process_compile(runs=10)  # jaxslam montecarlo in two new processes
 row = bench.capacity_row(scenarios.loop(), capacity=100, runs=100, epochs=50)
 cost = bench.gradient_cost(scenarios.loop(), runs=10)  # gradient vs forward, time and memory
+print("\n".join(bench.gradient_table(cost)))
 rows = bench.dynamax_rates(scenarios.loop(), runs=[1, 100])  # needs jaxslam[bench]
 ```
 
@@ -54,6 +55,7 @@ __all__ = [
     "capacity_row",
     "dynamax_rates",
     "gradient_cost",
+    "gradient_table",
     "montecarlo_rates",
     "pass_bandwidth",
 ]
@@ -225,6 +227,27 @@ def gradient_cost(
                     float(np.max(np.abs(a - b) / np.abs(b))) for a, b in zip(g, grads[ref])
                 )
     return rows
+
+
+def gradient_table(rows: dict[str, dict[str, Any]]) -> list[str]:
+    """`gradient_cost`'s rows as the lines of a table (with the gradients' agreement)."""
+    lines = [
+        f"{'mode':<28} {'compile s':>9} {'run s':>8} {'x':>6} {'XLA peak MiB':>12} {'x':>6} "
+        f"{'temp MiB':>8}"
+    ]
+    for name, r in rows.items():
+        lines.append(
+            f"{name:<28} {r['compile_seconds']:>9.2f} {r['seconds']:>8.3f} "
+            f"{r['time_ratio']:>6.2f} {r['peak_bytes'] / 2**20:>12.1f} {r['memory_ratio']:>6.2f} "
+            f"{r['temp_bytes'] / 2**20:>8.1f}"
+        )
+    for name, r in rows.items():
+        if "reference" in r:
+            lines.append(
+                f"  {name} against {r['reference']}: gradients agree to "
+                f"{r['max_relative_difference']:.1e} relative (finite: {r['finite']})"
+            )
+    return lines
 
 
 class _PlainKernels(EKFSLAM):

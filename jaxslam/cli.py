@@ -725,19 +725,7 @@ def cmd_bench(args) -> int:
             f"Gradient of the innovation NLL against the forward pass ({args.gradient_runs} "
             f"runs x {scenario.num_epochs} epochs, known association, seven parameters):"
         )
-        print(f"{'mode':<24} {'compile s':>9} {'run s':>8} {'x':>6} {'XLA peak MB':>11} {'x':>6}")
-        for name, r in grad.items():
-            print(
-                f"{name:<24} {r['compile_seconds']:>9.2f} {r['seconds']:>8.3f} "
-                f"{r['time_ratio']:>6.2f} {r['peak_bytes'] / 2**20:>11.1f} "
-                f"{r['memory_ratio']:>6.2f}"
-            )
-        for name, r in grad.items():
-            if "reference" in r:
-                print(
-                    f"  {name} against {r['reference']}: gradients agree to "
-                    f"{r['max_relative_difference']:.1e} relative"
-                )
+        print("\n".join(bench.gradient_table(grad)))
     out = {
         "jaxslam_version": __version__,
         "device": {"platform": device.platform, "kind": device.device_kind},
