@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
@@ -52,8 +53,13 @@ def default_float():
 
 # Cholesky factors and triangular solves of the small matrices filters meet every epoch (the
 # 2k x 2k innovation covariance of k observations). Up to `SMALL_MATRIX` rows they are
-# unrolled into elementwise arithmetic, which XLA fuses with its neighbours; LAPACK custom
-# calls would be one library call per matrix of a vmapped batch. Larger sizes use LAPACK.
+# unrolled into elementwise arithmetic, which XLA fuses with its neighbours; larger ones are a
+# loop over the columns (rows) in plain jnp. Neither calls LAPACK: jaxlib 0.10's batched
+# LAPACK kernels (potrf, trsm) split a vmapped batch over XLA's intra-op thread pool and wait
+# for it from inside that pool, so two such calls that XLA runs side by side (as it does in a
+# vmapped gradient) can occupy every worker of a 2-core machine and wait for ever (seen: the
+# gradient of 10 runs with up to 11 observations in a scan hung with both workers in
+# ``ParallelBatchMap``; `tests/test_kernels.py` checks that no LAPACK call is left).
 SMALL_MATRIX = 8
 
 
@@ -62,7 +68,7 @@ def cholesky(A: Array) -> Array:
     where it is not positive definite, as `jnp.linalg.cholesky`)."""
     m = A.shape[-1]
     if m > SMALL_MATRIX:
-        return jnp.linalg.cholesky(A)
+        return _cholesky_loop(A)
     L = [[None] * m for _ in range(m)]
     for j in range(m):
         s = A[..., j, j]
@@ -81,18 +87,40 @@ def cholesky(A: Array) -> Array:
     )
 
 
-def solve_lower(L: Array, B: Array) -> Array:
-    """``L^-1 B`` for a lower-triangular ``L`` ``(m, m)`` and ``B`` ``(m,)`` or ``(m, r)``
-    (forward substitution, unrolled up to `SMALL_MATRIX` rows)."""
-    m = L.shape[-1]
-    if m > SMALL_MATRIX:
-        import jax.scipy.linalg as jsl
+def _cholesky_loop(A: Array) -> Array:
+    """`cholesky` one column per iteration: column ``j`` is ``A[:, j] - L L[j]^T`` (the columns
+    not yet computed are zero) divided by its diagonal entry's square root."""
+    m = A.shape[-1]
+    i = jnp.arange(m)
 
-        return jsl.solve_triangular(L, B, lower=True)
-    rows = []
-    for i in range(m):
+    def column(j, L):
+        s = jnp.take(A, j, axis=-1) - jnp.einsum("...ik,...k->...i", L, jnp.take(L, j, axis=-2))
+        d = jnp.sqrt(jnp.take(s, j, axis=-1))[..., None]
+        col = jnp.where(i > j, s / d, jnp.where(i == j, d, 0.0))
+        return jnp.where(i == j, col[..., :, None], L)
+
+    return jax.lax.fori_loop(0, m, column, jnp.zeros_like(A))
+
+
+def solve_lower(L: Array, B: Array, *, transpose: bool = False) -> Array:
+    """``L^-1 B`` (``L^-T B`` with `transpose`) for a lower-triangular ``L`` ``(m, m)`` and
+    ``B`` ``(m,)`` or ``(m, r)``: forward (back) substitution, unrolled up to `SMALL_MATRIX`
+    rows, a loop over the rows above."""
+    m = L.shape[-1]
+    Lt = L.T if transpose else L  # the system's matrix, upper triangular if transposed
+    order = range(m - 1, -1, -1) if transpose else range(m)
+    if m > SMALL_MATRIX:
+
+        def row(step, X):
+            i = m - 1 - step if transpose else step
+            t = B[i] - jnp.tensordot(Lt[i], X, axes=1)  # the rows not yet solved are zero
+            return X.at[i].set(t / Lt[i, i])
+
+        return jax.lax.fori_loop(0, m, row, jnp.zeros_like(B))
+    rows = [None] * m
+    for i in order:
         t = B[i]
-        for k in range(i):
-            t = t - L[i, k] * rows[k]
-        rows.append(t / L[i, i])
+        for k in range(i + 1, m) if transpose else range(i):
+            t = t - Lt[i, k] * rows[k]
+        rows[i] = t / Lt[i, i]
     return jnp.stack(rows)

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._misc import wrap_angle
+from ._misc import cholesky, solve_lower, wrap_angle
 
 # -- chi-square quantiles, computed (no tables, no scipy) ----------------------------------------
 
@@ -159,8 +158,8 @@ def nees(error: Float[Array, "*K d"], cov: Float[Array, "*K d d"]) -> Array:
             + 2 * (c01 * e0 * e1 + c02 * e0 * e2 + c12 * e1 * e2)
         ) / det
         return jnp.where((P[..., 0, 0] > 0) & (c22 > 0) & (det > 0), q, jnp.nan)
-    L = jnp.linalg.cholesky(cov)
-    w = jax.scipy.linalg.solve_triangular(L, error[..., None], lower=True)[..., 0]
+    L = cholesky(cov)
+    w = jnp.vectorize(solve_lower, signature="(m,m),(m)->(m)")(L, error)
     return jnp.sum(w * w, axis=-1)
 
 

@@ -17,7 +17,7 @@ def _spd(rng, m, batch=()):
     return A @ np.swapaxes(A, -1, -2) + m * np.eye(m)
 
 
-@pytest.mark.parametrize("m", [1, 2, 3, 4, 6, SMALL_MATRIX, SMALL_MATRIX + 2])
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 6, SMALL_MATRIX, SMALL_MATRIX + 2, 21])
 def test_cholesky_and_solve_match_lapack(m):
     rng = np.random.default_rng(m)
     A = jnp.asarray(_spd(rng, m, (3,)))
@@ -26,15 +26,20 @@ def test_cholesky_and_solve_match_lapack(m):
     B = jnp.asarray(rng.normal(size=(m, 5)))
     b = jnp.asarray(rng.normal(size=m))
     for rhs in (B, b):
-        got = solve_lower(L[0], rhs)
-        ref = jsl.solve_triangular(L[0], rhs, lower=True)
-        np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
+        for transpose in (False, True):
+            got = solve_lower(L[0], rhs, transpose=transpose)
+            ref = jsl.solve_triangular(L[0], rhs, lower=True, trans="T" if transpose else 0)
+            np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
+    # under vmap, as the filters use them
+    got = jax.vmap(solve_lower)(L, jnp.stack([b, 2 * b, -b]))
+    np.testing.assert_allclose(got[1], 2 * solve_lower(L[1], b), rtol=1e-12)
 
 
-def test_cholesky_gradient_matches_lapack():
+@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3])
+def test_cholesky_gradient_matches_lapack(m):
     rng = np.random.default_rng(0)
-    A = jnp.asarray(_spd(rng, 4))
-    B = jnp.asarray(rng.normal(size=(4, 3)))
+    A = jnp.asarray(_spd(rng, m))
+    B = jnp.asarray(rng.normal(size=(m, 3)))
 
     def loss(chol, solve, A, B):
         L = chol(A)
@@ -51,6 +56,24 @@ def test_cholesky_gradient_matches_lapack():
     sym = lambda G: (G + G.T) / 2  # noqa: E731
     np.testing.assert_allclose(sym(got[0]), sym(ref[0]), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(got[1], ref[1], rtol=1e-10, atol=1e-12)
+
+
+def test_no_lapack_calls_in_a_vmapped_gradient():
+    """jaxlib 0.10's batched LAPACK kernels can deadlock XLA's thread pool when two run side by
+    side (`jaxslam._misc`): the helpers must not call them, at any size, under vmap and grad."""
+    rng = np.random.default_rng(1)
+    m = SMALL_MATRIX + 3
+    A = jnp.asarray(_spd(rng, m, (16,)))
+    B = jnp.asarray(rng.normal(size=(16, m, 4)))
+
+    def loss(A, B):
+        L = cholesky(A)
+        return jnp.sum(solve_lower(L, B) ** 2) + jnp.sum(solve_lower(L, B, transpose=True))
+
+    g = jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1))))
+    assert "lapack" not in g.lower(A, B).as_text()
+    assert "lapack" in jax.jit(jax.vmap(jnp.linalg.cholesky)).lower(A).as_text()  # the check bites
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in g(A, B))
 
 
 def test_not_positive_definite_is_nan_like_lapack():

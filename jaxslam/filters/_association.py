@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._misc import cholesky, solve_lower
+
 # Association codes (non-negative values are landmark slots).
 NEW = -1  # start a new landmark
 DISCARDED = -2  # ambiguous: neither compatible nor clearly new
@@ -26,12 +28,8 @@ def individual_compatibility(
         nis = (c * n0 * n0 - 2 * b * n0 * n1 + a * n1 * n1) / det
         logdet = jnp.log(det)
     else:
-        L = jnp.linalg.cholesky(S)
-        w = jax.vmap(
-            lambda nm: jax.vmap(lambda Lj, v: jax.scipy.linalg.solve_triangular(Lj, v, lower=True))(
-                L, nm
-            )
-        )(nu)
+        L = cholesky(S)
+        w = jax.vmap(lambda nm: jax.vmap(solve_lower)(L, nm))(nu)
         nis = jnp.sum(w * w, axis=-1)
         logdet = 2 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
     return nis, nis + logdet[None, :]

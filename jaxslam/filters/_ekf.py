@@ -821,7 +821,7 @@ class EKFSLAM(AbstractFilter):
             cov = _downdate(cov, Wt, upd, ops.downdate)
         else:  # Joseph: (I - K H) P (I - K H)^T + K R K^T, without forming I - K H
             cov = ops.exposed(cov)
-            K = jsl.solve_triangular(L, Wt, lower=True, trans="T").T  # P H^T S^-1
+            K = solve_lower(L, Wt, transpose=True).T  # P H^T S^-1
             A = cov - K @ PHt.T
             AHt = times_Ht(A, Hv, Hf).reshape(n, 2 * k)
             Rblk = jsl.block_diag(*jnp.where(mask, R, 0.0)) if k > 1 else jnp.where(mask[0], R, 0.0)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import jax.random as jr
 from jaxtyping import Array, Bool, Float, Int
 
-from .._misc import symmetrize, wrap_angle
+from .._misc import cholesky, symmetrize, wrap_angle
 from .._solution import RESULTS
 from ..models import AbstractMotionModel, RangeBearing
 from ..models._base import step_trajectory
@@ -727,7 +727,7 @@ def _chol_jittered(P, jitter):
     """Cholesky factor of ``P + jitter I`` for a symmetric positive semi-definite ``P``."""
     n = P.shape[-1]
     A = symmetrize(P) + jitter * jnp.eye(n, dtype=P.dtype)
-    return _chol3(A, jitter) if n == 3 else jnp.linalg.cholesky(A)
+    return _chol3(A, jitter) if n == 3 else cholesky(A)
 
 
 def _is_int(x) -> bool:

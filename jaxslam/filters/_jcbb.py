@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .._misc import symmetrize
+from .._misc import cholesky, solve_lower, symmetrize
 from ..metrics import chi2_ppf
 from ._association import DISCARDED, INVALID, NEW
 
@@ -158,12 +158,8 @@ def jcbb_search(
     cross = Hv @ Pvf @ jnp.swapaxes(Hf, -1, -2)
     S_ind = Hv @ Pvv @ jnp.swapaxes(Hv, -1, -2) + cross + jnp.swapaxes(cross, -1, -2)
     S_ind = symmetrize(S_ind + Hf @ Pff @ jnp.swapaxes(Hf, -1, -2) + R)
-    L_ind = jnp.linalg.cholesky(S_ind)
-    w = jax.vmap(
-        lambda nm: jax.vmap(lambda Lj, v: jax.scipy.linalg.solve_triangular(Lj, v, lower=True))(
-            L_ind, nm
-        )
-    )(nu_all)
+    L_ind = cholesky(S_ind)
+    w = jax.vmap(lambda nm: jax.vmap(solve_lower)(L_ind, nm))(nu_all)
     nis = jnp.sum(w * w, axis=-1)  # (M, N)
     logdet = 2 * jnp.sum(jnp.log(jnp.diagonal(L_ind, axis1=-2, axis2=-1)), axis=-1)
     ok = valid[:, None] & active[None, :] & (nis < gate_accept)
@@ -219,9 +215,7 @@ def jcbb_search(
         srow = jnp.where(paired_below[:, None, None], S_pairs[p, pid], 0.0)  # (M, 2, 2)
         srow = jnp.moveaxis(srow, 1, 0).reshape(2, two)  # S between p and the levels below
         Lmat = s["L"]
-        wv = jax.lax.linalg.triangular_solve(
-            Lmat, srow, left_side=False, lower=True, transpose_a=True
-        )  # srow L^-T, (2, 2M)
+        wv = solve_lower(Lmat, srow.T).T  # srow L^-T, (2, 2M)
         maskc = jnp.repeat(below, 2)
         wv = jnp.where(maskc[None, :], wv, 0.0)
         yv = jnp.where(maskc, s["y"], 0.0)
