@@ -154,8 +154,15 @@ def test_update_gradients_finite_at_degenerate_slots(association, mode, reverse)
 @pytest.mark.parametrize(
     "kwargs, ce",
     [
-        # nested segments: 40 = 3 * 12 + 4, 12 = 2 * 5 + 2, and the tail 4 < 5 unsegmented
-        (dict(association="nn", update_mode="sequential", heading_sensor=True), (12, 5)),
+        # nested segments: 40 = 3 * 12 + 4, 12 = 2 * 5 + 2, and the tail 4 < 5 unsegmented.
+        # Slow tier (45 s): the default tier checks the reverse rules kernel by kernel
+        # (tests/test_kernels.py), the whole gradient against finite differences (above) and
+        # nested segments' values (test_whitened_residuals_are_the_nll...).
+        pytest.param(
+            dict(association="nn", update_mode="sequential", heading_sensor=True),
+            (12, 5),
+            marks=pytest.mark.slow,
+        ),
         pytest.param(dict(association="known", form="joseph"), "auto", marks=pytest.mark.slow),
         pytest.param(dict(association="nn", linearization="fej"), "auto", marks=pytest.mark.slow),
         pytest.param(
