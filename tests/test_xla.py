@@ -2,7 +2,7 @@
 compiled with them computes is what it computes without them, an XLA that does not know an
 option gets none, and asking for them is left to the first compile (importing the package
 does not start JAX's backend). And what XLA makes of the driver: a vmapped run reads the data
-in place."""
+in place, and a differentiated one calls no LAPACK kernel."""
 
 import subprocess
 import sys
@@ -84,3 +84,21 @@ def test_importing_the_package_does_not_start_jax():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "3"
+
+
+def test_a_differentiated_run_calls_no_lapack():
+    """jaxlib 0.10's batched LAPACK kernels can deadlock XLA's thread pool when two run side by
+    side, as in a vmapped gradient (`jaxslam._misc`). With 5 observation slots the innovation
+    covariance is 10 x 10, past the unrolled Cholesky factor: the gradient of a vmapped run
+    must still make no LAPACK call (nor its forward pass, nor NN association's)."""
+    import jaxslam.tuning as jt
+
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=20, semi_axes=(40.0, 28.0))
+    scn = js.Scenario.from_dict({**js.scenarios.loop().config, "landmarks": lm, "waypoints": wp})
+    assert scn.max_obs == 5
+    data = jax.tree.map(lambda a: a[:, :30], jt.simulate_runs(jr.key(0), scn, 4))
+    for association, form, ce in (("known", "cholesky", 8), ("nn", "joseph", None)):
+        filt = js.EKFSLAM.from_scenario(scn, association=association, form=form)
+        params = jt.ModelParams.from_filter(filt, scn.noise())
+        loss = lambda p: jt.innovation_nll(filt, p, data, checkpoint_every=ce)  # noqa: E731
+        assert "lapack" not in jax.jit(jax.grad(loss)).lower(params).as_text()
