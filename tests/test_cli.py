@@ -248,6 +248,7 @@ def test_bench_writes_a_complete_report(tmp_path, blocks):
     assert 0 < row["roofline_fraction"] < 100 and b["dtype"] == "float64"
 
 
+@pytest.mark.slow  # 35-39 s of three CLI processes: the default tier stays well under 15 min
 def test_compile_cache_is_filled_then_used_and_can_be_off(tmp_path):
     """`--compile-cache DIR`: the first process stores its compiled programs there, a second
     one with the same study loads them (JAX logs each hit under JAX_LOG_COMPILES) and gives

@@ -162,7 +162,10 @@ def test_iekf_on_a_linear_model_is_the_ekf():
     np.testing.assert_allclose(runs[4].info.loglik, runs[1].info.loglik, atol=1e-9)
 
 
-@pytest.mark.parametrize("mode", ["batch", "sequential"])
+@pytest.mark.parametrize(
+    "mode",
+    [pytest.param("batch", marks=pytest.mark.slow), "sequential"],  # batch: 21 s, slow tier
+)
 def test_iekf_converges_to_the_map_estimate_of_one_update(mode):
     """Many IEKF iterations reach the minimiser of the update's MAP cost
     ``|x - x_pred|^2_{P^-1} + sum_j |z_j - h(x)|^2_{R^-1}`` (Gauss-Newton's fixed point), which
