@@ -59,7 +59,8 @@ def default_float():
 # for it from inside that pool, so two such calls that XLA runs side by side (as it does in a
 # vmapped gradient) can occupy every worker of a 2-core machine and wait for ever (seen: the
 # gradient of 10 runs with up to 11 observations in a scan hung with both workers in
-# ``ParallelBatchMap``; `tests/test_kernels.py` checks that no LAPACK call is left).
+# ``ParallelBatchMap``; `tests/test_kernels.py` and `tests/test_xla.py` check that no LAPACK
+# call is left).
 SMALL_MATRIX = 8
 
 
@@ -105,7 +106,7 @@ def _cholesky_loop(A: Array) -> Array:
 def solve_lower(L: Array, B: Array, *, transpose: bool = False) -> Array:
     """``L^-1 B`` (``L^-T B`` with `transpose`) for a lower-triangular ``L`` ``(m, m)`` and
     ``B`` ``(m,)`` or ``(m, r)``: forward (back) substitution, unrolled up to `SMALL_MATRIX`
-    rows, a loop over the rows above."""
+    rows, a loop over the rows for larger ``m``."""
     m = L.shape[-1]
     Lt = L.T if transpose else L  # the system's matrix, upper triangular if transposed
     order = range(m - 1, -1, -1) if transpose else range(m)

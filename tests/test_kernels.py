@@ -31,8 +31,10 @@ def test_cholesky_and_solve_match_lapack(m):
             ref = jsl.solve_triangular(L[0], rhs, lower=True, trans="T" if transpose else 0)
             np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
     # under vmap, as the filters use them
-    got = jax.vmap(solve_lower)(L, jnp.stack([b, 2 * b, -b]))
-    np.testing.assert_allclose(got[1], 2 * solve_lower(L[1], b), rtol=1e-12)
+    rhs = jnp.stack([b, 2 * b, -b])
+    got = jax.vmap(solve_lower)(L, rhs)
+    ref = jax.vmap(lambda L, v: jsl.solve_triangular(L, v, lower=True))(L, rhs)
+    np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
 
 
 @pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3])
