@@ -66,7 +66,33 @@ SMALL_MATRIX = 8
 
 def cholesky(A: Array) -> Array:
     """Lower Cholesky factor of the symmetric positive-definite ``A`` ``(..., m, m)`` (NaN
-    where it is not positive definite, as `jnp.linalg.cholesky`)."""
+    where it is not positive definite, as `jnp.linalg.cholesky`); only the lower triangle of
+    ``A`` is read.
+
+    Its derivative is given in closed form, ``dL = L Phi(L^-1 dA L^-T)`` (``Phi``: the lower
+    triangle, half the diagonal), with `solve_lower`'s solves, which transpose into solves:
+    autodiff of the unrolled factor transposes it operation by operation, and reverse mode
+    of the loop stores every iteration's ``L``."""
+    return _cholesky_jvp(A)
+
+
+@jax.custom_jvp
+def _cholesky_jvp(A):
+    return _cholesky(A)
+
+
+@_cholesky_jvp.defjvp
+def _cholesky_tangent(primals, tangents):
+    (A,), (dA,) = primals, tangents
+    L = _cholesky(A)
+    dA = jnp.tril(dA) + jnp.swapaxes(jnp.tril(dA, -1), -1, -2)  # as read: the lower triangle
+    solve = jnp.vectorize(solve_lower, signature="(m,m),(m,r)->(m,r)")
+    X = solve(L, jnp.swapaxes(solve(L, dA), -1, -2))  # L^-1 dA L^-T
+    phi = jnp.tril(X, -1) + 0.5 * jnp.tril(jnp.triu(X))
+    return L, L @ phi
+
+
+def _cholesky(A: Array) -> Array:
     m = A.shape[-1]
     if m > SMALL_MATRIX:
         return _cholesky_loop(A)
@@ -106,7 +132,24 @@ def _cholesky_loop(A: Array) -> Array:
 def solve_lower(L: Array, B: Array, *, transpose: bool = False) -> Array:
     """``L^-1 B`` (``L^-T B`` with `transpose`) for a lower-triangular ``L`` ``(m, m)`` and
     ``B`` ``(m,)`` or ``(m, r)``: forward (back) substitution, unrolled up to `SMALL_MATRIX`
-    rows, a loop over the rows for larger ``m``."""
+    rows, a loop over the rows for larger ``m``.
+
+    A `jax.lax.custom_linear_solve`, so that derivatives are solves too: the tangent is
+    ``L^-1 (dB - dL X)``, and in reverse mode the cotangent of ``B`` is one substitution the
+    other way, ``L^-T X_bar``, and that of ``L`` a product, ``-B_bar X^T``, where autodiff of
+    the unrolled substitution would transpose it operation by operation (under `vmap`, a few
+    kernels per row of ``B``)."""
+    system = jnp.tril(L)  # only the lower triangle is read, and differentiated
+    system = system.T if transpose else system
+    return jax.lax.custom_linear_solve(
+        lambda X: system @ X,
+        B,
+        lambda _, b: _substitute(L, b, transpose),
+        lambda _, b: _substitute(L, b, not transpose),
+    )
+
+
+def _substitute(L: Array, B: Array, transpose: bool) -> Array:
     m = L.shape[-1]
     Lt = L.T if transpose else L  # the system's matrix, upper triangular if transposed
     order = range(m - 1, -1, -1) if transpose else range(m)

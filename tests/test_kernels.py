@@ -2,13 +2,15 @@
 factors and triangular solves against LAPACK, and the EKF's covariance downdate (custom JVP)
 and augmentation scatters (unique indices) against JAX's autodiff of the plain code."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 import pytest
 
-from jaxslam._misc import SMALL_MATRIX, cholesky, solve_lower, symmetrize
+from jaxslam._misc import SMALL_MATRIX, _cholesky, cholesky, solve_lower, symmetrize
 from jaxslam.filters._symcov import PLAIN, REVERSE, plain_downdate
 
 
@@ -58,6 +60,53 @@ def test_cholesky_gradient_matches_lapack(m):
     sym = lambda G: (G + G.T) / 2  # noqa: E731
     np.testing.assert_allclose(sym(got[0]), sym(ref[0]), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(got[1], ref[1], rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3])
+@pytest.mark.parametrize("transpose", [False, True])
+def test_solve_derivatives_match_lapack(m, transpose):
+    """`solve_lower` is a `custom_linear_solve`: its derivatives in both modes are LAPACK's,
+    and like the substitution it reads (and differentiates) only the lower triangle of L."""
+    rng = np.random.default_rng(m)
+    L = _spd(rng, m)
+    L = jnp.asarray(np.linalg.cholesky(L) + np.triu(rng.normal(size=(m, m)), 1))  # junk above
+    B = jnp.asarray(rng.normal(size=(m, 3)))
+    trans = "T" if transpose else 0
+
+    def loss(solve, L, B):
+        return jnp.sum(jnp.sin(solve(L, B)))
+
+    ours = lambda L, B: solve_lower(L, B, transpose=transpose)  # noqa: E731
+    lapack = lambda L, B: jsl.solve_triangular(L, B, lower=True, trans=trans)  # noqa: E731
+    got = jax.grad(partial(loss, ours), argnums=(0, 1))(L, B)
+    ref = jax.grad(partial(loss, lapack), argnums=(0, 1))(L, B)
+    for g, r in zip(got, ref):
+        np.testing.assert_allclose(g, r, rtol=1e-10, atol=1e-12)
+    assert float(jnp.max(jnp.abs(jnp.triu(got[0], 1)))) == 0.0
+    dL, dB = jnp.asarray(rng.normal(size=(m, m))), jnp.asarray(rng.normal(size=(m, 3)))
+    got = jax.jvp(partial(loss, ours), (L, B), (dL, dB))[1]
+    ref = jax.jvp(partial(loss, lapack), (L, B), (dL, dB))[1]
+    np.testing.assert_allclose(got, ref, rtol=1e-10)
+
+
+@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3])
+def test_cholesky_derivatives_read_the_lower_triangle(m):
+    """`cholesky`'s closed-form derivative: forward mode equals LAPACK's in a symmetric
+    direction, and what it reads is the lower triangle: a tangent above the diagonal is
+    ignored, and the gradient there is zero (below, it is autodiff's of the plain loop)."""
+    rng = np.random.default_rng(m + 1)
+    A = jnp.asarray(_spd(rng, m))
+    D = rng.normal(size=(m, m))
+    D = jnp.asarray(D + D.T)
+    got = jax.jvp(cholesky, (A,), (D,))[1]
+    ref = jax.jvp(jnp.linalg.cholesky, (A,), (D,))[1]
+    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(jax.jvp(cholesky, (A,), (jnp.tril(D),))[1], got, rtol=1e-12)
+    loss = lambda chol: lambda A: jnp.sum(jnp.sin(chol(A)))  # noqa: E731
+    g = jax.grad(loss(cholesky))(A)
+    assert float(jnp.max(jnp.abs(jnp.triu(g, 1)))) == 0.0
+    plain = jax.grad(loss(_cholesky))(A)  # autodiff of the plain unrolled factor or loop
+    np.testing.assert_allclose(g, plain, rtol=1e-10, atol=1e-12)
 
 
 def test_no_lapack_calls_in_a_vmapped_gradient():

@@ -102,3 +102,28 @@ def test_a_differentiated_run_calls_no_lapack():
         params = jt.ModelParams.from_filter(filt, scn.noise())
         loss = lambda p: jt.innovation_nll(filt, p, data, checkpoint_every=ce)  # noqa: E731
         assert "lapack" not in jax.jit(jax.grad(loss)).lower(params).as_text()
+
+
+def test_a_differentiated_run_stores_no_covariance_sized_mask():
+    """Above 4 observation slots the EKF downdate is applied block by block, each block only
+    where it holds an update (`lax.cond`). Decided per run, under vmap that is a select of the
+    whole covariance, and reverse mode stores its covariance-sized mask for every block of
+    every epoch (a 100-landmark map with 11 slots: 271 MiB for the gradient of 10 runs, now
+    98 MiB). Decided for the batch of runs (`RUN_AXIS`) it is a real branch: no batched mask
+    of the covariance's shape in the program, in the forward pass or the gradient."""
+    import re
+
+    import jaxslam.tuning as jt
+
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=20, semi_axes=(40.0, 28.0))
+    scn = js.Scenario.from_dict({**js.scenarios.loop().config, "landmarks": lm, "waypoints": wp})
+    assert scn.max_obs == 5  # two blocks of slots
+    data = jax.tree.map(lambda a: a[:, :30], jt.simulate_runs(jr.key(0), scn, 4))
+    filt = js.EKFSLAM.from_scenario(scn, association="known")
+    params = jt.ModelParams.from_filter(filt, scn.noise())
+    n = 3 + 2 * filt.capacity
+    batched_mask = re.compile(rf"tensor<(\d+x)+{n}x{n}xi1>")
+    for ce in (8, None):
+        loss = lambda p: jt.innovation_nll(filt, p, data, checkpoint_every=ce)  # noqa: E731
+        for program in (jax.jit(loss), jax.jit(jax.grad(loss))):
+            assert not batched_mask.search(program.lower(params).as_text())

@@ -61,9 +61,10 @@ def _downdate(P, Wt, upd, kernel):
     """``P - Wt^T Wt`` (`kernel`, a `CovarianceOps.downdate`) for the whitened gain
     ``Wt = L^-1 H P`` ``(2k, n)`` of ``k`` observation slots, updated slots first (``upd``
     sorted, the others' rows zero). Up to `_DOWNDATE_BLOCK` slots it is one pass; above, each
-    block of slots is applied only if it holds an updated one (``lax.cond``: a long log whose
-    scans hold a few observations in many padded slots pays for the observations it has, not
-    for the padding). A pass of more rows is not cheaper than two: at n = 1003 XLA's fused
+    block of slots is applied only if it holds an updated one (``lax.cond``, decided for the
+    whole batch when the runs axis is named `RUN_AXIS`: a long log whose scans hold a few
+    observations in many padded slots pays for the observations it has, not for the
+    padding). A pass of more rows is not cheaper than two: at n = 1003 XLA's fused
     pass of 16 outer products per entry measured 2.3x (alone) to 4x (in a replay) the time of
     one of 8.
 
@@ -77,7 +78,11 @@ def _downdate(P, Wt, upd, kernel):
     B = _DOWNDATE_BLOCK
     for start in range(0, k, B):
         Wb = Wt[2 * start : 2 * min(start + B, k)]
-        P = jax.lax.cond(upd[start], kernel, lambda P, W: P, P, Wb)
+        # One decision for a named batch (a block without updates is an exact no-op, its rows
+        # of Wt are zero): a per-run one is a select of P under vmap, whose reverse mode
+        # stores a P-sized mask per block per epoch.
+        needed = batch_max(upd[start].astype(jnp.int32)) > 0
+        P = jax.lax.cond(needed, kernel, lambda P, W: P, P, Wb)
     return P
 
 
