@@ -1153,10 +1153,11 @@ def plot_tuning(
     from . import plot
 
     plt = plot.plt
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4), layout="constrained")
     h = np.asarray(loss_history)
     a1.plot(np.arange(len(h)), h, "o-", ms=3)
     a1.set_xlabel("solver step")
+    a1.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
     a1.set_ylabel("loss")
     a1.set_title("loss")
     a1.grid(alpha=0.3)
