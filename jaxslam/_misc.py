@@ -144,12 +144,14 @@ def solve_lower(L: Array, B: Array, *, transpose: bool = False) -> Array:
     return jax.lax.custom_linear_solve(
         lambda X: system @ X,
         B,
-        lambda _, b: _substitute(L, b, transpose),
-        lambda _, b: _substitute(L, b, not transpose),
+        lambda _, b: substitute_lower(L, b, transpose),
+        lambda _, b: substitute_lower(L, b, not transpose),
     )
 
 
-def _substitute(L: Array, B: Array, transpose: bool) -> Array:
+def substitute_lower(L: Array, B: Array, transpose: bool = False) -> Array:
+    """`solve_lower`'s substitution itself, differentiated (if at all) by plain autodiff: the
+    `solve` of another `jax.lax.custom_linear_solve`."""
     m = L.shape[-1]
     Lt = L.T if transpose else L  # the system's matrix, upper triangular if transposed
     order = range(m - 1, -1, -1) if transpose else range(m)

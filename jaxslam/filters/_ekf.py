@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jaxtyping import Array, Bool, Float, Int
 
-from .._misc import cholesky, solve_lower, symmetrize, wrap_angle
+from .._misc import cholesky, solve_lower, substitute_lower, symmetrize, wrap_angle
 from .._solution import RESULTS
 from ..models import AbstractMotionModel, RangeBearing
 from ..models._base import rigid_jacobian
@@ -93,23 +93,31 @@ def _solve_leading(L, B, upd):
     updated slots need the solve. Above `_DOWNDATE_BLOCK` slots it runs on the fewest leading
     blocks of `_DOWNDATE_BLOCK` slots that hold them (``lax.switch``; under ``vmap`` the
     batch's largest when the runs axis is named `RUN_AXIS`, otherwise every branch is
-    evaluated)."""
+    evaluated).
+
+    A `jax.lax.custom_linear_solve` (``L`` is ``blockdiag(L_u, I)``, so the same switch
+    solves the transposed system): reverse mode keeps ``L`` and the solution, which the
+    downdate keeps anyway, where a switch of differentiated solves kept each branch's
+    residuals (a 100-landmark map with 11 slots: gradient peak 98 -> 80 MiB)."""
     k = upd.shape[0]
-    solve = _recomputed(solve_lower)  # unrolled: recomputed, not stored, in reverse mode
     if k <= _DOWNDATE_BLOCK:
-        return solve(L, B)
+        return solve_lower(L, B)
     sizes = tuple(range(_DOWNDATE_BLOCK, k, _DOWNDATE_BLOCK)) + (k,)
     need = jnp.sum(upd)
     branch = batch_max(jnp.searchsorted(jnp.asarray(sizes), need))  # one for a named batch
 
-    def leading(b):
-        def solve_block(L, B):
-            W = solve(L[: 2 * b, : 2 * b], B[: 2 * b])
-            return jnp.concatenate([W, jnp.zeros((2 * (k - b),) + B.shape[1:], B.dtype)])
+    def substitute(transpose):
+        def leading(b):
+            def solve(B):  # L = blockdiag(L_u, I): the rows past the updated ones are B's
+                X = substitute_lower(L[: 2 * b, : 2 * b], B[: 2 * b], transpose)
+                return jnp.concatenate([X, B[2 * b :]])
 
-        return solve_block
+            return solve
 
-    return jax.lax.switch(branch, [leading(b) for b in sizes], L, B)
+        return lambda _, B: jax.lax.switch(branch, [leading(b) for b in sizes], B)
+
+    tril = jnp.tril(L)
+    return jax.lax.custom_linear_solve(lambda X: tril @ X, B, substitute(False), substitute(True))
 
 
 class Linearization(eqx.Module):
