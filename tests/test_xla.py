@@ -108,9 +108,10 @@ def test_a_differentiated_run_stores_no_covariance_sized_mask():
     """Above 4 observation slots the EKF downdate is applied block by block, each block only
     where it holds an update (`lax.cond`). Decided per run, under vmap that is a select of the
     whole covariance, and reverse mode stores its covariance-sized mask for every block of
-    every epoch (a 100-landmark map with 11 slots: 271 MiB for the gradient of 10 runs, now
-    98 MiB). Decided for the batch of runs (`RUN_AXIS`) it is a real branch: no batched mask
-    of the covariance's shape in the program, in the forward pass or the gradient."""
+    every epoch (a 100-landmark map with 11 slots: 271 MiB for the gradient of 10 runs, 98
+    MiB without them). Decided for the batch of runs (`RUN_AXIS`) it is a real branch: no
+    batched mask of the covariance's shape in the program, in the forward pass or the
+    gradient."""
     import re
 
     import jaxslam.tuning as jt

@@ -44,7 +44,8 @@ def _recomputed(f):
     scan output, i.e. one more kernel, per scalar intermediate per epoch: with them
     recomputed a differentiated epoch stores 67 residuals instead of 186 (gradient benchmark:
     1.46 -> 1.40 s, peak 28.3 -> 27.0 MB, its compile 21.9 -> 19.0 s). Forward runs are
-    unchanged."""
+    unchanged. (The solve of the gain, `_solve_leading`, is a linear solve whose reverse mode
+    keeps only ``L`` and its solution: not recomputed.)"""
     return jax.checkpoint(lambda *a: f(*a), prevent_cse=False)
 
 
