@@ -129,29 +129,30 @@ def _cholesky_loop(A: Array) -> Array:
     return jax.lax.fori_loop(0, m, column, jnp.zeros_like(A))
 
 
-def solve_lower(L: Array, B: Array, *, transpose: bool = False) -> Array:
+def solve_lower(L: Array, B: Array, *, transpose: bool = False, substitute=None) -> Array:
     """``L^-1 B`` (``L^-T B`` with `transpose`) for a lower-triangular ``L`` ``(m, m)`` and
     ``B`` ``(m,)`` or ``(m, r)``: forward (back) substitution, unrolled up to `SMALL_MATRIX`
-    rows, a loop over the rows for larger ``m``.
+    rows, a loop over the rows for larger ``m`` (`substitute_lower`; `substitute`, a function
+    ``(L, B, transpose)`` of the same values, replaces it where ``L`` has structure to use).
 
     A `jax.lax.custom_linear_solve`, so that derivatives are solves too: the tangent is
     ``L^-1 (dB - dL X)``, and in reverse mode the cotangent of ``B`` is one substitution the
     other way, ``L^-T X_bar``, and that of ``L`` a product, ``-B_bar X^T``, where autodiff of
     the unrolled substitution would transpose it operation by operation (under `vmap`, a few
     kernels per row of ``B``)."""
+    substitute = substitute_lower if substitute is None else substitute
     system = jnp.tril(L)  # only the lower triangle is read, and differentiated
     system = system.T if transpose else system
     return jax.lax.custom_linear_solve(
         lambda X: system @ X,
         B,
-        lambda _, b: substitute_lower(L, b, transpose),
-        lambda _, b: substitute_lower(L, b, not transpose),
+        lambda _, b: substitute(L, b, transpose),
+        lambda _, b: substitute(L, b, not transpose),
     )
 
 
 def substitute_lower(L: Array, B: Array, transpose: bool = False) -> Array:
-    """`solve_lower`'s substitution itself, differentiated (if at all) by plain autodiff: the
-    `solve` of another `jax.lax.custom_linear_solve`."""
+    """`solve_lower`'s substitution itself (its derivatives by plain autodiff)."""
     m = L.shape[-1]
     Lt = L.T if transpose else L  # the system's matrix, upper triangular if transposed
     order = range(m - 1, -1, -1) if transpose else range(m)

@@ -184,6 +184,45 @@ def test_many_slot_update_equals_numpy_reference(updated, form):
             np.testing.assert_allclose(infos.whitened[r], i_ref.whitened, rtol=0, atol=1e-12)
 
 
+def test_many_slot_update_gradient_matches_finite_differences():
+    """The many-slot update's derivatives: its leading-block solve is a linear solve whose
+    reverse mode is the transposed substitution (`_solve_leading`), forward mode the plain
+    one. The gradient (plain kernels and the reverse-mode ones) against central finite
+    differences and forward mode, in a direction of the mean and the covariance."""
+    M, N = 11, 12
+    rng = np.random.default_rng(11)
+    x, P, state = random_state(rng, N, N)
+    ekf = js.EKFSLAM(js.Bicycle(WB), js.RangeBearing(), N, association="known")
+    lm_of = rng.permutation(N)[:M]
+    z = np.stack([ref.range_bearing(x[:3], x[3 + 2 * j : 5 + 2 * j]) for j in lm_of])
+    z = z + rng.normal(size=(M, 2)) * [0.1, 0.02]
+    upd = np.isin(np.arange(M), (1, 2, 4, 7, 8))  # two leading blocks of slots
+    meas = epoch(np.where(upd[:, None], z, 0.0), upd, np.where(upd, lm_of, -1))
+    W = jnp.asarray(rng.normal(size=P.shape))
+
+    def loss(filt):
+        def f(mean, cov):
+            st = eqx.tree_at(lambda s: (s.mean, s.cov), state, (mean, cov))
+            new, info = filt.update(st, NOISE, meas)
+            new = filt.exposed(new)  # as `run_filter` hands it on (reverse kernels: symmetric)
+            return info.loglik + 0.1 * jnp.sum(new.mean**2) + jnp.sum(W * new.cov)
+
+        return f
+
+    f = jax.jit(loss(ekf))
+    m0, c0 = jnp.asarray(state.mean), jnp.asarray(state.cov)
+    dm = jnp.asarray(rng.normal(size=m0.shape)) * 0.1
+    dc = rng.normal(size=P.shape) * 0.01
+    dc = jnp.asarray(dc + dc.T)
+    h = 1e-5
+    fd = (f(m0 + h * dm, c0 + h * dc) - f(m0 - h * dm, c0 - h * dc)) / (2 * h)
+    forward = jax.jit(lambda m, c: jax.jvp(f, (m, c), (dm, dc))[1])(m0, c0)
+    np.testing.assert_allclose(forward, fd, rtol=1e-6)
+    for filt in (ekf, ekf.for_reverse_mode()):
+        gm, gc = jax.jit(jax.grad(loss(filt), argnums=(0, 1)))(m0, c0)
+        np.testing.assert_allclose(jnp.sum(gm * dm) + jnp.sum(gc * dc), forward, rtol=1e-9)
+
+
 def test_nearest_neighbour_equals_numpy_reference():
     rng = np.random.default_rng(3)
     x, P, state = random_state(rng, 4, 8)

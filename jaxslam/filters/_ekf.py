@@ -96,7 +96,7 @@ def _solve_leading(L, B, upd):
     batch's largest when the runs axis is named `RUN_AXIS`, otherwise every branch is
     evaluated).
 
-    A `jax.lax.custom_linear_solve` (``L`` is ``blockdiag(L_u, I)``, so the same switch
+    `solve_lower` with this substitution (``L`` is ``blockdiag(L_u, I)``, so the same switch
     solves the transposed system): reverse mode keeps ``L`` and the solution, which the
     downdate keeps anyway, where a switch of differentiated solves kept each branch's
     residuals (a 100-landmark map with 11 slots: gradient peak 98 -> 80 MiB)."""
@@ -107,7 +107,7 @@ def _solve_leading(L, B, upd):
     need = jnp.sum(upd)
     branch = batch_max(jnp.searchsorted(jnp.asarray(sizes), need))  # one for a named batch
 
-    def substitute(transpose):
+    def substitute(L, B, transpose):
         def leading(b):
             def solve(B):  # L = blockdiag(L_u, I): the rows past the updated ones are B's
                 X = substitute_lower(L[: 2 * b, : 2 * b], B[: 2 * b], transpose)
@@ -115,10 +115,9 @@ def _solve_leading(L, B, upd):
 
             return solve
 
-        return lambda _, B: jax.lax.switch(branch, [leading(b) for b in sizes], B)
+        return jax.lax.switch(branch, [leading(b) for b in sizes], B)
 
-    tril = jnp.tril(L)
-    return jax.lax.custom_linear_solve(lambda X: tril @ X, B, substitute(False), substitute(True))
+    return solve_lower(L, B, substitute=substitute)
 
 
 class Linearization(eqx.Module):
