@@ -33,6 +33,22 @@ def _umask() -> int:
     return mask
 
 
+def jsonable(obj):
+    """`obj` with every non-finite float as ``None`` (JSON has no NaN or inf) and numpy scalars
+    and arrays as Python numbers and lists, through dicts, lists and tuples."""
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return jsonable(obj.item())
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
 def write_json(path, obj) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as f:

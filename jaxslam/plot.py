@@ -87,3 +87,40 @@ def slam_map(
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     save(fig, path)
+
+
+def errors(path, evaluation, *, title=""):
+    """Position (x, y) and, where the ground truth has one, heading error of the aligned
+    estimate at every ground-truth fix against time, with the filter's ±2σ, and the blind
+    stretches (no detection) shaded (`jaxslam.evaluation.Evaluation`)."""
+    ev = evaluation
+    G, P, C, t = ev.groundtruth, ev.pose, ev.pose_cov, ev.t
+    heading = G.shape[1] == 3
+    rows = 3 if heading else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(9, 1.9 * rows + 0.6), sharex=True)
+    e = G[:, :2] - P[:, :2]
+    series = [(e[:, 0], C[:, 0, 0], "x error (m)"), (e[:, 1], C[:, 1, 1], "y error (m)")]
+    if heading:
+        dh = (G[:, 2] - P[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        series.append((np.degrees(dh), np.degrees(1.0) ** 2 * C[:, 2, 2], "heading error (deg)"))
+    for ax, (err, var, label) in zip(axes, series):
+        s2 = 2 * np.sqrt(np.clip(var, 0, None))
+        ax.fill_between(t, -s2, s2, color="tab:blue", alpha=0.2, lw=0, label="filter ±2σ")
+        ax.plot(t, err, color="tab:red", lw=0.8, label="error")
+        for b0, b1 in ev.blind:
+            ax.axvspan(b0, b1, color="0.6", alpha=0.3, lw=0)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    if len(ev.blind):
+        axes[0].axvspan(np.nan, np.nan, color="0.6", alpha=0.3, label="no detections")
+    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
+    axes[-1].set_xlabel("time (s)")
+    a = ev.report.get("ate", {})
+    head = (
+        f"ATE {a['rmse']:.3f} m over {a['pairs']} fixes ({ev.report['alignment']['method']} alignment)"
+        if a
+        else ""
+    )
+    fig.suptitle(f"{title}: {head}" if title else head, fontsize=10)
+    fig.tight_layout()
+    save(fig, path)

@@ -11,15 +11,20 @@ summary = replay.replay_job("vp_log", "out_vp", filter="ekf", association="nn")
 
 `replay_job` writes to its output folder:
 
-- ``trajectory.tum``: the pose after each epoch, ``t x y z qx qy qz qw`` (TUM format, as read by
-  the `evo` tool; z = 0, the heading as a rotation about z);
+- ``trajectory.tum``: the filter's pose at full rate (the start, after every control step and
+  after every scan's update, including scans without detections), ``t x y z qx qy qz qw`` (TUM
+  format, as read by the `evo` tool; z = 0, the heading as a rotation about z);
+- ``estimates.npz``: the same rows with their covariances and the per-scan NIS and association
+  (`jaxslam.evaluation.Estimates`);
 - ``map.csv``: ``id,x,y,var_x,cov_xy,var_y,true_id`` for every mapped landmark (``id`` the
   slot; ``true_id`` the id of the observation that created it, empty where unknown);
 - ``summary.json``: settings, timing (``seconds`` of filtering without compilation,
   ``compile_seconds``, ``realtime_factor`` = log duration / ``seconds``), ``landmarks``,
-  ``nis_mean``, ``fraction_nis_inside_band``, association counts, ``ate_vs_groundtruth`` after a
-  rigid alignment (where the log has ground truth) and ``landmark_rmse`` (where it has
-  ``landmarks.csv``);
+  ``nis_mean``, ``fraction_nis_inside_band``, association counts, and the short figures of
+  the evaluation (`jaxslam.evaluation.short_summary`: ATE, map error, NEES);
+- where the log has ground truth or landmarks, the evaluation (`jaxslam.evaluation`):
+  ``evaluation.json``, ``errors.png``, ``groundtruth.tum`` and
+  ``trajectory_at_groundtruth.tum``;
 - ``map.png``: landmarks with 2-sigma ellipses, the estimated path and the ground truth (e.g.
   GPS) brought into the map frame; ``nis.png``: the NIS of every update over time.
 """
@@ -34,8 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_path, write_json
+from ._io import atomic_path, jsonable, write_json
 from ._xla import filter_compiler_options
+from .evaluation import Estimates, evaluate_log, short_summary, write_evaluation, write_tum
 
 FILTERS = ("ekf", "fastslam2")
 ASSOCIATIONS = ("known", "nn", "jcbb")
@@ -60,6 +66,8 @@ class ReplayResult:
     seconds: float  # filtering time without compilation
     duration: float  # seconds of log replayed
     settings: dict[str, Any]
+    estimates: Any = None  # `jaxslam.evaluation.Estimates`: the pose at full rate
+    estimates_seconds: float = 0.0  # the time to compute the per-step estimates
 
 
 def _resolve(log, name, value, default):
@@ -144,6 +152,11 @@ def replay(
     trace = compiled(*args, **kwargs)
     jax.block_until_ready(trace.pose)
     t2 = time.perf_counter()
+    step_pose, step_cov = F.step_estimates(
+        filt.motion, params, trace.pose, trace.pose_cov, meas, init_pose=pose0, init_cov=cov0
+    )
+    est = Estimates.from_run(ep, trace, step_pose, step_cov, pose0, cov0)
+    t3 = time.perf_counter()
     means, covs, active, ids = filt.map_estimate(trace.final_state)
     code = int(trace.result._value)
     dropped = int(np.asarray(trace.final_state.dropped))
@@ -190,6 +203,8 @@ def replay(
         seconds=t2 - t1,
         duration=float(ep.t[-1] - ep.t[0]) if len(ep.t) > 1 else 0.0,
         settings=settings,
+        estimates=est,
+        estimates_seconds=t3 - t2,
     )
 
 
@@ -320,78 +335,7 @@ def nis_statistics(res: ReplayResult, gate_accept: float) -> dict[str, Any]:
     }
 
 
-def trajectory_error(
-    res: ReplayResult, gt_t: np.ndarray, gt_xy: np.ndarray, *, max_gap: float = 1.0
-) -> dict[str, Any]:
-    """ATE of the estimated positions against ground truth (e.g. GPS fixes): the estimate is
-    interpolated linearly at each ground-truth time inside the replayed span whose neighbouring
-    epochs are at most `max_gap` seconds apart, then rigidly aligned (Horn/Umeyama, no scale).
-    Returns the ATE, the number of fixes used and the alignment ``(theta, tx, ty)``."""
-    import jax.numpy as jnp
-
-    from .metrics import align_rigid
-
-    t = res.t
-    inside = (gt_t >= t[0]) & (gt_t <= t[-1])
-    j = np.clip(np.searchsorted(t, gt_t, side="left"), 1, len(t) - 1)
-    gap = t[j] - t[j - 1]
-    use = inside & (gap <= max_gap) if len(t) > 1 else inside
-    if use.sum() < 3:
-        return {"ate_vs_groundtruth": None, "groundtruth_used": int(use.sum())}
-    ex = np.interp(gt_t[use], t, res.pose[:, 0])
-    ey = np.interp(gt_t[use], t, res.pose[:, 1])
-    est = np.stack([ex, ey], axis=1)
-    ref = gt_xy[use, :2]
-    theta, tr = (np.asarray(v) for v in align_rigid(jnp.asarray(est), jnp.asarray(ref)))
-    c, s = math.cos(float(theta)), math.sin(float(theta))
-    aligned = est @ np.array([[c, s], [-s, c]]) + tr
-    err = np.sqrt(np.sum((aligned - ref) ** 2, axis=1))
-    return {
-        "ate_vs_groundtruth": float(np.sqrt(np.mean(err**2))),
-        "ate_max": float(err.max()),
-        "groundtruth_used": int(use.sum()),
-        "groundtruth_rows": int(len(gt_t)),
-        "alignment": {"theta": float(theta), "tx": float(tr[0]), "ty": float(tr[1])},
-    }
-
-
-def landmark_error(res: ReplayResult, landmarks: np.ndarray, landmark_ids: np.ndarray) -> dict:
-    """RMSE of the mapped landmarks against the true ones, in the log frame: by the id of the
-    observation that created each slot where known, else to the nearest true landmark."""
-    act = res.map_active.astype(bool)
-    if not act.any():
-        return {"landmark_rmse": None, "landmarks_scored": 0}
-    means = res.map_mean[act]
-    ids = res.map_ids[act]
-    pos = {int(i): k for k, i in enumerate(landmark_ids)}
-    known = np.array([int(i) in pos for i in ids])
-    if known.all():
-        truth = landmarks[[pos[int(i)] for i in ids]]
-        method = "by id"
-    else:
-        d = np.linalg.norm(means[:, None, :] - landmarks[None, :, :], axis=-1)
-        truth = landmarks[np.argmin(d, axis=1)]
-        method = "nearest true landmark"
-    err = np.sum((means - truth) ** 2, axis=1)
-    return {
-        "landmark_rmse": float(np.sqrt(err.mean())),
-        "landmarks_scored": int(len(err)),
-        "landmark_rmse_method": method,
-    }
-
-
 # -- output files -------------------------------------------------------------------------------
-
-
-def write_tum(path: str, t: np.ndarray, pose: np.ndarray) -> None:
-    """TUM trajectory: ``t x y z qx qy qz qw`` (planar: z = 0, rotation about z)."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            for ti, (x, y, phi) in zip(t, pose):
-                fh.write(
-                    f"{ti:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 "
-                    f"{math.sin(phi / 2):.9f} {math.cos(phi / 2):.9f}\n"
-                )
 
 
 def write_map_csv(path: str, res: ReplayResult) -> None:
@@ -506,28 +450,32 @@ def replay_job(
         "new": int((assoc == -1).sum()),
         "discarded": int((assoc == -2).sum()),
     }
-    gt_aligned = None
-    if log.groundtruth is not None:
-        te = trajectory_error(res, log.groundtruth_t, log.groundtruth)
-        summary.update(te)
-        if te.get("alignment"):
-            a = te["alignment"]
-            c, s = math.cos(a["theta"]), math.sin(a["theta"])
+    ev = None
+    if log.groundtruth is not None or log.landmarks is not None:
+        act = res.map_active.astype(bool)
+        ev = evaluate_log(res.estimates, log, map_xy=res.map_mean[act], map_ids=res.map_ids[act])
+    summary.update(short_summary(ev.report if ev is not None else {}))
+    summary["estimate_rows"] = int(len(res.estimates.t))
+    os.makedirs(out_dir, exist_ok=True)
+    write_tum(os.path.join(out_dir, "trajectory.tum"), res.estimates.t, res.estimates.pose)
+    res.estimates.save(
+        os.path.join(out_dir, "estimates.npz"),
+        control_std=np.asarray(log.config.control_std, float),
+        obs_std=np.asarray(log.config.obs_std, float),
+    )
+    write_map_csv(os.path.join(out_dir, "map.csv"), res)
+    if ev is not None:
+        write_evaluation(out_dir, ev, plots=plots, title=f"{filter} / {association}")
+    write_json(os.path.join(out_dir, "summary.json"), jsonable(summary))
+    if plots:
+        gt_in_map = None
+        if ev is not None and len(ev.t):
+            a = ev.report["alignment"]
+            c, s_ = math.cos(a["theta"]), math.sin(a["theta"])
             # ground truth in the map frame: the inverse of the estimate -> truth alignment
             d = log.groundtruth[:, :2] - np.array([a["tx"], a["ty"]])
-            gt_aligned = d @ np.array([[c, -s], [s, c]])
-    else:
-        summary["ate_vs_groundtruth"] = None
-    if log.landmarks is not None:
-        summary.update(landmark_error(res, log.landmarks, log.landmark_ids))
-    else:
-        summary["landmark_rmse"] = None
-    os.makedirs(out_dir, exist_ok=True)
-    write_tum(os.path.join(out_dir, "trajectory.tum"), res.t, res.pose)
-    write_map_csv(os.path.join(out_dir, "map.csv"), res)
-    write_json(os.path.join(out_dir, "summary.json"), _json_safe(summary))
-    if plots:
-        _plot_map(out_dir, log, res, gt_aligned, summary)
+            gt_in_map = d @ np.array([[c, -s_], [s_, c]])
+        _plot_map(out_dir, log, res, gt_in_map, summary)
         _plot_nis(os.path.join(out_dir, "nis.png"), res, ga, nis["nis_mean_consistent_gated"])
     return summary
 
@@ -543,7 +491,7 @@ def _plot_map(out_dir, log, res, gt_aligned, summary):
         est_means=res.map_mean,
         est_covs=res.map_cov,
         est_active=res.map_active,
-        est_path=res.pose[:, :2],
+        est_path=res.estimates.pose[:, :2],
         extra_path=gt_aligned,
         extra_label=label,
         title=(
@@ -553,18 +501,6 @@ def _plot_map(out_dir, log, res, gt_aligned, summary):
             else f"{summary['filter']} / {summary['association']}: {summary['landmarks']} landmarks"
         ),
     )
-
-
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, np.generic):
-        return _json_safe(obj.item())
-    return obj
 
 
 def convert_victoria_park(data_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict:
@@ -714,5 +650,5 @@ def tune_log(
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     write_json(os.path.join(out_dir, "log.json"), new_cfg.to_dict())
-    write_json(os.path.join(out_dir, "tune.json"), _json_safe(out))
+    write_json(os.path.join(out_dir, "tune.json"), jsonable(out))
     return out

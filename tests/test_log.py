@@ -379,12 +379,16 @@ def test_simulated_log_replays_like_the_simulator(sim_run, tmp_path):
     out = tmp_path / "out"
     s = replay.replay_job(d, out)
     assert s["result"] == "" and s["capacity"] == 2 * scn.num_landmarks
+    # trajectory.tum at full rate: the start, every control step, every scan's update
     tum = np.loadtxt(out / "trajectory.tum")
-    assert tum.shape == (scn.num_epochs, 8)
-    np.testing.assert_allclose(tum[:, 0], sim.truth.t, atol=1e-6)
-    np.testing.assert_allclose(tum[:, 1:3], ref.pose[:, :2], rtol=0, atol=2e-6)
-    heading = 2 * np.arctan2(tum[:, 6], tum[:, 7])
-    np.testing.assert_allclose(js.wrap_angle(heading - ref.pose[:, 2]), 0.0, atol=1e-6)
+    K, S = m0.dt.shape
+    assert tum.shape == (1 + K * S, 8) and s["estimate_rows"] == 1 + K * S
+    scan = np.isin(tum[:, 0].round(6), np.asarray(sim.truth.t).round(6))
+    assert scan.sum() == scn.num_epochs
+    np.testing.assert_allclose(tum[scan, 0], sim.truth.t, atol=1e-9)
+    np.testing.assert_allclose(tum[scan, 1:3], ref.pose[:, :2], rtol=0, atol=2e-9)
+    heading = 2 * np.arctan2(tum[scan, 6], tum[scan, 7])
+    np.testing.assert_allclose(js.wrap_angle(heading - ref.pose[:, 2]), 0.0, atol=1e-9)
     means, _, active, ids = ekf.map_estimate(ref.final_state)
     mp = np.genfromtxt(out / "map.csv", delimiter=",", names=True)
     assert len(mp) == int(active.sum())
@@ -393,8 +397,10 @@ def test_simulated_log_replays_like_the_simulator(sim_run, tmp_path):
     )
     np.testing.assert_array_equal(mp["true_id"], np.asarray(ids)[np.asarray(active)])
     ate = js.metrics.ate(ref.pose[:, :2], sim.truth.pose[:, :2])
-    assert s["ate_vs_groundtruth"] == pytest.approx(float(ate), abs=1e-5)
-    assert s["landmark_rmse"] is not None and s["landmark_rmse_method"] == "by id"
+    assert s["ate_vs_groundtruth"] == pytest.approx(float(ate), abs=1e-9)
+    assert s["ate_pairs"] == scn.num_epochs
+    assert s["landmark_rmse"] is not None and s["landmark_match"] == "ids"
+    assert s["landmarks_matched"] + s["landmarks_missed"] == scn.num_landmarks
     assert 0.8 < s["nis_mean"] < 2.0 and s["fraction_nis_inside_band"] > 0.85
     # Nearest neighbour accepts NIS < gate only: the gated band holds ~95 % of the epochs
     # (measured 0.948), the plain chi2 band more (0.972: its upper end is out of reach).
@@ -403,7 +409,9 @@ def test_simulated_log_replays_like_the_simulator(sim_run, tmp_path):
     assert s["seconds"] > 0 and s["realtime_factor"] > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["landmarks"] == int(active.sum())
-    for f in ("trajectory.tum", "map.csv", "summary.json", "map.png", "nis.png"):
+    for f in ("trajectory.tum", "estimates.npz", "map.csv", "summary.json", "map.png", "nis.png"):
+        assert (out / f).stat().st_size > 0, f
+    for f in ("evaluation.json", "errors.png", "groundtruth.tum", "trajectory_at_groundtruth.tum"):
         assert (out / f).stat().st_size > 0, f
 
 

@@ -217,7 +217,7 @@ def test_first_minute_replay_is_consistent(vp_log, tmp_path):
     # consistent value under the gate (1.37).
     assert 0.05 < s["nis_mean"] < 2.0
     assert s["updates"] > 0.7 * s["observations"] and s["updates"] > 1500
-    assert s["ate_vs_groundtruth"] < 3.0 and s["groundtruth_used"] > 150
+    assert s["ate_vs_groundtruth"] < 3.0 and s["ate_pairs"] > 150
     tum = np.loadtxt(tmp_path / "out" / "trajectory.tum")
     assert tum.shape[1] == 8 and np.all(np.diff(tum[:, 0]) > 0)
 

@@ -788,13 +788,19 @@ class LogEpochs:
     - `measurements`: padded `Measurements` (``K`` epochs of ``S`` steps and ``M`` slots);
     - `t` ``(K,)``: the time of each epoch (its scan, or the end of its steps);
     - `is_scan` ``(K,)``: False for prediction-only epochs inserted by ``max_steps``;
-    - `dropped_obs`: observations left out by the range limits (not used).
+    - `dropped_obs`: observations left out by the range limits (not used);
+    - `step_start`, `step_end` ``(K, S)``: the time span of each control step (NaN for the
+      ``dt = 0`` padding), so that a per-step estimate can be placed in time;
+    - `t0`: the time of the initial pose.
     """
 
     measurements: Measurements
     t: np.ndarray
     is_scan: np.ndarray
     dropped_obs: int
+    step_start: np.ndarray | None = None
+    step_end: np.ndarray | None = None
+    t0: float | None = None
 
 
 def _start_time(log: Log) -> float:
@@ -872,6 +878,10 @@ def log_epochs(
     dts = np.zeros((K, S))
     controls[epoch_of_step, slot_of_step] = cu[ci]
     dts[epoch_of_step, slot_of_step] = dt
+    step_start = np.full((K, S), np.nan)
+    step_end = np.full((K, S), np.nan)
+    step_start[epoch_of_step, slot_of_step] = starts
+    step_end[epoch_of_step, slot_of_step] = ends
     times = np.zeros(K)
     is_scan = np.zeros(K, dtype=bool)
     last = offset + chunks - 1
@@ -918,7 +928,15 @@ def log_epochs(
         ids=jnp.asarray(ids),
         heading=jnp.zeros(K, dtype),
     )
-    return LogEpochs(measurements=meas, t=times, is_scan=is_scan, dropped_obs=dropped)
+    return LogEpochs(
+        measurements=meas,
+        t=times,
+        is_scan=is_scan,
+        dropped_obs=dropped,
+        step_start=step_start,
+        step_end=step_end,
+        t0=float(t0),
+    )
 
 
 # -- logs of simulated runs ---------------------------------------------------------------------

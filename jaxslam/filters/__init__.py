@@ -24,3 +24,4 @@ from ._fastslam import (
     FastSLAMInfo as FastSLAMInfo,
     FastSLAMState as FastSLAMState,
 )
+from ._pose import propagate_pose as propagate_pose, step_estimates as step_estimates
