@@ -409,11 +409,14 @@ def cmd_montecarlo(args) -> int:
         return "n/a" if v is None else format(v, spec)
 
     print(
-        f"{s['runs']} runs x {s['epochs']} epochs: ANEES(pose) {fmt(s['anees_pose'], '.3f')} "
-        f"(band {s['nees_band'][0]:.3f}..{s['nees_band'][1]:.3f}, "
+        f"{s['runs']} runs x {s['epochs']} epochs: ANEES(pose) mean {fmt(s['anees_pose'], '.3g')}"
+        f", median {fmt(s['anees_pose_median'], '.3f')}, degenerate covariance in "
+        f"{fmt(s['nees_degenerate_fraction'] and 100 * s['nees_degenerate_fraction'], '.2g')}% "
+        f"of run-epochs (band {s['nees_band'][0]:.3f}..{s['nees_band'][1]:.3f}, "
         f"{fmt(s['fraction_inside_band'] and 100 * s['fraction_inside_band'], '.1f')}% of epochs "
         f"inside), RMSE pos {fmt(s['rmse_position'], '.3f')} m, heading "
-        f"{fmt(s['rmse_heading'] and math.degrees(s['rmse_heading']), '.3f')} deg, failed "
+        f"{fmt(s['rmse_heading'] and math.degrees(s['rmse_heading']), '.3f')} deg, ATE "
+        f"{fmt(s['ate'], '.3f')} m, failed "
         f"{s['failed_runs']}; compile {s['compile_seconds']:.1f} s, run {s['run_seconds']:.1f} s "
         f"on {s['devices']} {jax.devices()[0].platform.upper()} device(s) "
         f"({fmt(s['run_epochs_per_second'], '.0f')} run-epochs/s, {s['resumed_runs']} runs "
@@ -780,6 +783,38 @@ def cmd_replay(args) -> int:
     return 0 if not s.get("result") else 1
 
 
+def cmd_evaluate(args) -> int:
+    from .evaluation import evaluate_run
+
+    r = evaluate_run(
+        args.run,
+        args.log,
+        out_dir=args.out,
+        config=args.config,
+        plots=not args.no_plots,
+        alignment=args.align,
+        nees_alignment=args.nees_align,
+        gate=args.gate,
+    )
+    parts = []
+    if "ate" in r:
+        a = r["ate"]
+        parts.append(f"ATE {a['rmse']:.3f} m ({a['pairs']} fixes, {r['alignment']['method']})")
+        n = r["nees"]
+        if n["mean"] is not None:
+            parts.append(
+                f"NEES {n['mean']:.2f} ({n['dof']} dof, {100 * n['fraction_inside']:.0f}% in band)"
+            )
+    if "map" in r:
+        m = r["map"]["trajectory_alignment"]
+        rm = "n/a" if m["rmse"] is None else f"{m['rmse']:.3f} m"
+        parts.append(
+            f"map {rm}: {m['matched']} matched, {m['missed']} missed, {m['spurious']} spurious"
+        )
+    print(", ".join(parts), f"-> {args.out or args.run}/evaluation.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxslam", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -959,6 +994,37 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="replay_out")
     _compile_cache_args(rp)
     rp.set_defaults(func=cmd_replay)
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="evaluate a replay's estimates against a log's ground truth and landmarks",
+        description="Reads RUN/estimates.npz and RUN/map.csv (as `jaxslam replay` writes them) "
+        "and the log's groundtruth.csv and landmarks.csv; writes evaluation.json (ATE, RPE, "
+        "map error with matched/missed/spurious counts, NEES against the ground truth, each "
+        "with its definition), errors.png, groundtruth.tum and trajectory_at_groundtruth.tum.",
+    )
+    ev.add_argument("run", help="a replay's output folder")
+    ev.add_argument("--log", required=True, help="the log folder replayed")
+    ev.add_argument("--config", metavar="JSON", help="the log.json replayed, if not the log's")
+    ev.add_argument(
+        "--align",
+        default="se2",
+        choices=["se2", "first", "none"],
+        help="alignment for the ATE and the map (default se2: Umeyama, no scale, as evo --align)",
+    )
+    ev.add_argument(
+        "--nees-align",
+        default="none",
+        choices=["se2", "first", "none"],
+        help="alignment for the NEES and errors.png (default none: the log's frame is the "
+        "ground truth's)",
+    )
+    ev.add_argument(
+        "--gate", type=float, default=2.0, help="map matching gate in metres (default 2)"
+    )
+    ev.add_argument("--no-plots", action="store_true", help="skip errors.png")
+    ev.add_argument("--out", help="output folder (default: RUN)")
+    ev.set_defaults(func=cmd_evaluate)
     return p
 
 

@@ -216,6 +216,8 @@ class Estimates:
     def load(cls, path: str | os.PathLike) -> Estimates:
         """Read what `save` wrote, checking that every field is there with consistent shapes."""
         path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{path}: no such file (`jaxslam replay` writes it)")
         try:
             with np.load(path) as z:
                 d = {f.name: z[f.name] for f in dataclasses.fields(cls) if f.name in z}
@@ -402,7 +404,8 @@ def rpe_pairs(
     """Consecutive pairs ``(i, j)`` along the reference (evo's `filter_pairs_by_path`, by time
     for ``unit="s"``): from ``i = 0``, ``j`` is the first row whose path length (``m``: summed
     distances between consecutive positions) or time (``s``) since ``i`` reaches `delta`, then
-    ``i = j``."""
+    ``i = j`` (times within a relative 1e-9 of `delta` count as reaching it: sampled times
+    carry round-off)."""
     if not delta > 0:
         raise ValueError(f"rpe: delta must be > 0, got {delta!r}")
     if unit == "m":
@@ -413,11 +416,12 @@ def rpe_pairs(
         steps = np.diff(np.asarray(t, float))
     else:
         raise ValueError(f"rpe: unit must be 'm' or 's', got {unit!r}")
+    reach = delta if unit == "m" else delta * (1 - 1e-9)  # times: no miss by round-off
     ids = [0]
     acc = 0.0
     for k, s in enumerate(steps.tolist(), start=1):
         acc += s
-        if acc >= delta:
+        if acc >= reach:
             ids.append(k)
             acc = 0.0
     ids = np.asarray(ids)
@@ -503,6 +507,8 @@ def map_error(
     ``missed``, ``spurious``, ``method`` (``"ids"`` or ``"assignment"``), ``gate`` and the
     ``alignment`` used.
     """
+    if not (isinstance(gate, int | float) and math.isfinite(gate) and gate > 0):
+        raise ValueError(f"map_error: gate must be a finite number > 0 (metres), got {gate!r}")
     true_xy = np.asarray(true_xy, float).reshape(-1, 2)
     est_xy = np.asarray(est_xy, float).reshape(-1, 2)
     by_id = (
@@ -558,8 +564,6 @@ def _match(true_xy, est_w, true_ids, est_ids, gate, by_id):
         return ti, np.array([best[k] for k in ti], dtype=int)
     from scipy.optimize import linear_sum_assignment
 
-    if not gate > 0:
-        raise ValueError(f"map_error: gate must be > 0, got {gate!r}")
     big = gate * (1 + min(d.shape))  # any pair beyond the gate costs more than all within it
     ti, ei = linear_sum_assignment(np.where(d <= gate, d, big))
     keep = d[ti, ei] <= gate

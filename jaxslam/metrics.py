@@ -163,6 +163,47 @@ def nees(error: Float[Array, "*K d"], cov: Float[Array, "*K d d"]) -> Array:
     return jnp.sum(w * w, axis=-1)
 
 
+def degenerate_covariance(cov: Float[Array, "*K d d"], floor: float = 1e-12) -> Array:
+    """Whether each covariance ``(d <= 3)`` is numerically degenerate: not positive definite
+    once ``floor * I`` is taken off, i.e. it claims a variance below `floor` (1e-12: a standard
+    deviation under 1 um or 1 urad) in some direction, or is not positive definite at all. A
+    particle filter whose weight sits on one particle reports such a covariance; its NEES is
+    then huge and meaningless. Sylvester's criterion on ``cov - floor I``."""
+    d = cov.shape[-1]
+    P = cov - floor * jnp.eye(d, dtype=cov.dtype)
+    if d == 1:
+        return ~(P[..., 0, 0] > 0)
+    m1 = P[..., 0, 0]
+    m2 = P[..., 0, 0] * P[..., 1, 1] - P[..., 0, 1] * P[..., 1, 0]
+    if d == 2:
+        return ~((m1 > 0) & (m2 > 0))
+    if d != 3:
+        raise ValueError(f"degenerate_covariance: d must be 1, 2 or 3, got {d}")
+    m3 = (
+        P[..., 0, 0] * (P[..., 1, 1] * P[..., 2, 2] - P[..., 1, 2] * P[..., 2, 1])
+        - P[..., 0, 1] * (P[..., 1, 0] * P[..., 2, 2] - P[..., 1, 2] * P[..., 2, 0])
+        + P[..., 0, 2] * (P[..., 1, 0] * P[..., 2, 1] - P[..., 1, 1] * P[..., 2, 0])
+    )
+    return ~((m1 > 0) & (m2 > 0) & (m3 > 0))
+
+
+def rpe_errors(
+    ref: Float[Array, "K 3"], est: Float[Array, "K 3"], i: Array, j: Array
+) -> tuple[Array, Array]:
+    """Relative pose errors over the pairs ``(i, j)`` (reference first; pairs from
+    `jaxslam.evaluation.rpe_pairs`): the translation part ``|t((Q_i^-1 Q_j)^-1 (P_i^-1 P_j))|``
+    and the rotation angle (radians) of each pair, as `jaxslam.evaluation.rpe` (vmappable)."""
+
+    def rel(a, b):
+        c, s = jnp.cos(a[:, 2]), jnp.sin(a[:, 2])
+        d = b[:, :2] - a[:, :2]
+        return c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], b[:, 2] - a[:, 2]
+
+    qx, qy, qh = rel(ref[i], ref[j])
+    px, py, ph = rel(est[i], est[j])
+    return jnp.sqrt((px - qx) ** 2 + (py - qy) ** 2), jnp.abs(wrap_angle(ph - qh))
+
+
 def align_rigid(est: Float[Array, "K 2"], ref: Float[Array, "K 2"]) -> tuple[Array, Array]:
     """Best rigid 2-D alignment (rotation ``theta``, translation ``t``) of ``est`` onto ``ref``
     in the least-squares sense (Horn/Umeyama without scale)."""

@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from . import metrics
-from ._io import write_json, write_npz
+from ._io import jsonable, write_json, write_npz
 from ._solution import RESULTS, result_name
 from ._xla import METRICS_COMPILER_OPTIONS, SIMULATOR_COMPILER_OPTIONS, filter_compiler_options
 from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt
@@ -42,7 +42,10 @@ class MonteCarloResult:
       filters: ``neff``, ``resampled``, ``distinct_ancestors``);
     - `per_run`: ``failed``, ``result`` (a `RESULTS` index), ``ate``, ``landmark_rmse``,
       ``nis_sum``, ``nis_count``, ``assoc_total``, ``assoc_correct``, ``assoc_discarded``,
-      ``landmarks``;
+      ``landmarks``, ``nees_degenerate`` (epochs whose pose covariance is degenerate,
+      `jaxslam.metrics.degenerate_covariance`), and per RPE delta ``D`` (``1m``, ``5m``, ``10m``,
+      ``1s``, ``10s``; pairs along the true course, `jaxslam.evaluation.rpe_pairs`)
+      ``rpe_translation_D`` (m) and ``rpe_rotation_deg_D``, each the RMSE over the run's pairs;
     - `example`: run 0's estimated path ``pose (K, 3)``, ``pose_cov``, the true path ``truth``
       and its final map ``map_mean``, ``map_cov``, ``map_active``, ``map_ids``;
     - `compile_seconds`, `run_seconds`; `devices`: the devices each process sharded a
@@ -62,6 +65,7 @@ class MonteCarloResult:
     run_seconds: float
     computed_runs: int  # runs computed in this call (the rest were resumed from checkpoints)
     devices: int = 1
+    rpe_pairs: dict[str, int] = dataclasses.field(default_factory=dict)  # pairs per RPE delta
 
     @property
     def epochs(self) -> int:
@@ -93,7 +97,13 @@ class MonteCarloResult:
         nis_count = pr["nis_count"][good].sum()
         total = pr["assoc_total"][good].sum()
         decided = total - pr["assoc_discarded"][good].sum()
-        codes = [result_name(c) for c in np.unique(pr["result"][pr["failed"]])]
+        codes = [
+            "nonfinite NEES (pose covariance not positive definite)"
+            if c == RESULTS.successful._value
+            else result_name(c)
+            for c in np.unique(pr["result"][pr["failed"]])
+        ]
+        nees_good = self.anees_pose[np.isfinite(self.anees_pose)]
         out = {
             "runs": self.runs,
             "epochs": self.epochs,
@@ -105,6 +115,11 @@ class MonteCarloResult:
             "resumed_runs": self.runs - self.computed_runs,
             "devices": self.devices,
             "anees_pose": float(np.nanmean(self.anees_pose)),
+            "anees_pose_median": float(np.median(nees_good)) if nees_good.size else float("nan"),
+            "nees_degenerate_fraction": float(pr["nees_degenerate"][good].sum())
+            / (int(good.sum()) * self.epochs)
+            if "nees_degenerate" in pr and good.any()
+            else float("nan"),
             "anees_position": float(np.nanmean(self.anees_position)),
             "nees_band": list(band),
             "nees_band_position": list(self.band(2)),
@@ -113,6 +128,15 @@ class MonteCarloResult:
             "rmse_heading": float(np.sqrt(np.nanmean(self.rmse_heading**2))),
             "rmse_landmarks": mean(pr["landmark_rmse"]),
             "ate": mean(pr["ate"]),
+            "rpe": {
+                name: {
+                    "translation_rmse": mean(pr[f"rpe_translation_{name}"]),
+                    "rotation_rmse_deg": mean(pr[f"rpe_rotation_deg_{name}"]),
+                    "pairs": pairs,
+                }
+                for name, pairs in self.rpe_pairs.items()
+                if f"rpe_translation_{name}" in pr
+            },
             "nis_mean": float(pr["nis_sum"][good].sum() / nis_count) if nis_count else float("nan"),
             "association_correct_fraction": float(pr["assoc_correct"][good].sum() / decided)
             if decided
@@ -123,24 +147,59 @@ class MonteCarloResult:
             "landmarks_mapped_mean": mean(pr["landmarks"]),
             "failed_runs": self.failed_runs,
             "failure_reasons": [str(c) for c in codes],
+            "definitions": DEFINITIONS,
         }
         if "neff" in self.series:
             out["mean_neff"] = float(np.nanmean(self.series["neff"]))
             out["resample_fraction"] = float(np.nanmean(self.series["resampled"]))
             out["distinct_ancestors_final"] = float(self.series["distinct_ancestors"][-1])
-        return {k: _jsonable(v) for k, v in out.items()}
+        return jsonable(out)
 
 
-def _jsonable(v):
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    if isinstance(v, list):
-        return [_jsonable(x) for x in v]
-    return v
+DEFINITIONS = {
+    "anees_pose": "mean over epochs of the pose NEES (3 dof) averaged over the good runs",
+    "anees_pose_median": "median over epochs of the same average",
+    "nees_degenerate_fraction": "fraction of good run-epochs whose pose covariance claims a "
+    "variance below 1e-12 (m^2, rad^2) in some direction or is not positive definite "
+    "(jaxslam.metrics.degenerate_covariance); their NEES is in the averages",
+    "nees_band": "two-sided 95 % chi-square band of the average NEES over the good runs",
+    "fraction_inside_band": "fraction of epochs whose average pose NEES lies in nees_band",
+    "ate": "mean over good runs of the position RMSE at the epochs after the least-squares "
+    "rigid alignment of the run's path onto the true one (Horn/Umeyama, no scale)",
+    "rpe": "per delta (m: path length, s: time along the true course; consecutive pairs as "
+    "evo's): mean over good runs of each run's RMSE of the translation part (m) and rotation "
+    "angle (deg) of (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)",
+    "failed_runs": "runs whose filter failed (non-finite values, capacity exceeded, ...) or "
+    "whose NEES is not finite: left out of every average",
+}
 
 
-def run_metrics(filt: AbstractFilter, trace, data, scenario: Scenario) -> dict[str, jax.Array]:
-    """Per-run statistics of one filter run against the simulated truth (vmappable)."""
+def rpe_pairs(scenario: Scenario) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The RPE pairs of a scenario's epochs along its true course, by name (``"1m"``, ...,
+    ``"10s"``; the deltas of `jaxslam.evaluation`); a delta longer than the course has none."""
+    from .evaluation import RPE_DISTANCES, RPE_SECONDS, rpe_pairs as pairs_of
+
+    S = scenario.steps_per_epoch
+    poses = np.asarray(scenario.course_poses)[S::S][: scenario.num_epochs]
+    t = scenario.epoch_times
+    out = {}
+    for deltas, unit in ((RPE_DISTANCES, "m"), (RPE_SECONDS, "s")):
+        for d in deltas:
+            i, j = pairs_of(poses, d, unit, t)
+            if len(i):
+                out[f"{d:g}{unit}"] = (i, j)
+    return out
+
+
+def run_metrics(
+    filt: AbstractFilter,
+    trace,
+    data,
+    scenario: Scenario,
+    rpe: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> dict[str, jax.Array]:
+    """Per-run statistics of one filter run against the simulated truth (vmappable); `rpe`:
+    the RPE pairs (`rpe_pairs`)."""
     err = metrics.pose_error(data.truth.pose, trace.pose)
     nees_pose = metrics.nees(err, trace.pose_cov)
     nees_pos = metrics.nees(err[:, :2], trace.pose_cov[:, :2, :2])
@@ -165,7 +224,12 @@ def run_metrics(filt: AbstractFilter, trace, data, scenario: Scenario) -> dict[s
         "assoc_correct": jnp.sum(valid & (expected != INVALID) & (assoc == expected)),
         "assoc_discarded": jnp.sum(valid & (assoc == DISCARDED)),
         "landmarks": jnp.sum(active),
+        "nees_degenerate": jnp.sum(metrics.degenerate_covariance(trace.pose_cov)),
     }
+    for name, (i, j) in (rpe or {}).items():
+        tr, rot = metrics.rpe_errors(data.truth.pose, trace.pose, i, j)
+        out[f"rpe_translation_{name}"] = jnp.sqrt(jnp.mean(tr**2))
+        out[f"rpe_rotation_deg_{name}"] = jnp.degrees(jnp.sqrt(jnp.mean(rot**2)))
     for name in _PARTICLE_SERIES:
         if hasattr(info, name):
             out[name] = getattr(info, name).astype(nees_pose.dtype)
@@ -198,13 +262,13 @@ def _filter_chunk(filt_static, scn_static, dyn, keys, data):
     return jax.vmap(one, axis_name=RUN_AXIS)(keys, data)
 
 
-def _metrics_chunk(filt_static, scn_static, dyn, trace, data):
+def _metrics_chunk(filt_static, scn_static, dyn, trace, data, rpe=None):
     filt_dyn, _, scn_dyn = dyn
     filt = eqx.combine(filt_dyn, filt_static)
     scenario = eqx.combine(scn_dyn, scn_static)
 
     def one(trace, data):
-        m = run_metrics(filt, trace, data, scenario)
+        m = run_metrics(filt, trace, data, scenario, rpe)
         means, covs, active, ids = filt.map_estimate(trace.final_state)
         example = {
             "pose": trace.pose,
@@ -370,8 +434,9 @@ def montecarlo(
         in_shardings=(replicated, run_sharding, run_sharding),
         out_shardings=run_sharding,
     )
+    pairs = rpe_pairs(scenario)
     metrics_fn = jax.jit(
-        lambda dyn, trace, data: _metrics_chunk(filt_static, scn_static, dyn, trace, data),
+        lambda dyn, trace, data: _metrics_chunk(filt_static, scn_static, dyn, trace, data, pairs),
         in_shardings=(replicated, run_sharding, run_sharding),
     )
     compile_seconds = 0.0
@@ -394,7 +459,7 @@ def montecarlo(
             metrics_chunk = metrics_compiled.result()
         compile_seconds = time.perf_counter() - t0
 
-    acc = _Accumulator(runs, scenario.num_epochs)
+    acc = _Accumulator(runs, scenario.num_epochs, _per_run_names(pairs))
     done = computed = 0
     t0 = time.perf_counter()
     for i in mine:
@@ -421,7 +486,8 @@ def montecarlo(
         acc.allgather()
     if nproc > 1:
         computed = int(np.sum(multihost_utils_allgather(np.asarray(computed))))
-    return acc.result(scenario, compile_seconds, run_seconds, computed, ndev)
+    res = acc.result(scenario, compile_seconds, run_seconds, computed, ndev)
+    return dataclasses.replace(res, rpe_pairs={k: len(v[0]) for k, v in pairs.items()})
 
 
 _PER_RUN = (
@@ -435,7 +501,15 @@ _PER_RUN = (
     "assoc_correct",
     "assoc_discarded",
     "landmarks",
+    "nees_degenerate",
 )
+
+
+def _per_run_names(pairs) -> tuple[str, ...]:
+    rpe = [f"rpe_{part}_{name}" for name in pairs for part in ("translation", "rotation_deg")]
+    return _PER_RUN + tuple(rpe)
+
+
 _SERIES = ("nees_pose", "nees_position", "sq_position", "sq_heading") + _PARTICLE_SERIES
 _RUN_DTYPES = {
     "failed": np.bool_,
@@ -445,6 +519,7 @@ _RUN_DTYPES = {
     "assoc_correct": np.int64,
     "assoc_discarded": np.int64,
     "landmarks": np.int64,
+    "nees_degenerate": np.int64,
 }
 
 
@@ -465,7 +540,7 @@ def multihost_utils_allgather(x):
 def _reduce_chunk(m: dict[str, np.ndarray], example: dict | None) -> dict[str, np.ndarray]:
     """A chunk's per-run scalars, its per-epoch sums over the good runs, and its good count."""
     good = ~m["failed"]
-    out = {f"run/{k}": m[k] for k in _PER_RUN}
+    out = {f"run/{k}": v for k, v in m.items() if k not in _SERIES}
     for name in _SERIES:
         if name in m:
             out[f"sum/{name}"] = np.where(good[:, None], m[name], 0.0).sum(axis=0)
@@ -533,7 +608,8 @@ class _Accumulator:
     """Adds reduced chunks into per-run arrays and per-epoch sums (every field combines by
     addition, so results from several processes gather with one sum)."""
 
-    def __init__(self, runs: int, epochs: int):
+    def __init__(self, runs: int, epochs: int, names: tuple[str, ...] = _PER_RUN):
+        self.names = names
         self.runs = runs
         self.epochs = epochs
         self.per_run: dict[str, np.ndarray] = {}
@@ -564,7 +640,7 @@ class _Accumulator:
             f"run/{n}": self.per_run[n].astype(np.float64)
             if n in self.per_run
             else np.zeros(self.runs)
-            for n in _PER_RUN
+            for n in self.names
         }
         local.update(
             {
@@ -575,7 +651,7 @@ class _Accumulator:
         local["good"] = np.asarray(float(self.count))
         g = multihost_utils.process_allgather(local)  # every leaf gains a leading process axis
         self.per_run = {
-            n: g[f"run/{n}"].sum(axis=0).astype(_RUN_DTYPES.get(n, np.float64)) for n in _PER_RUN
+            n: g[f"run/{n}"].sum(axis=0).astype(_RUN_DTYPES.get(n, np.float64)) for n in self.names
         }
         self.sums = {
             n: g[f"sum/{n}"].sum(axis=0) for n in _SERIES if n in self.sums or n in _SERIES[:4]

@@ -457,8 +457,8 @@ def _check_times(path: str, t: np.ndarray, lines: np.ndarray, strict: bool) -> N
         i = int(np.argmax(bad)) + 1
         what = "strictly increasing" if strict else "non-decreasing (sorted)"
         raise ValueError(
-            f"{path}:{lines[i]}: times must be {what}: t={t[i]!r} after t={t[i - 1]!r} "
-            f"(line {lines[i - 1]})"
+            f"{path}:{lines[i]}: times must be {what}: t={float(t[i])!r} after "
+            f"t={float(t[i - 1])!r} (line {lines[i - 1]})"
         )
 
 
@@ -701,6 +701,14 @@ def read_log(folder: str | os.PathLike) -> Log:
         landmark_ids=lm_ids,
         folder=folder,
     )
+    if gt_t is not None:
+        start, end = _start_time(log), float(obs_t[-1])
+        if not np.any((gt_t >= start) & (gt_t <= end)):
+            raise ValueError(
+                f"{os.path.join(folder, 'groundtruth.csv')}: no fix inside the log's span "
+                f"[{start!r}, {end!r}] s (the fixes span [{float(gt_t[0])!r}, "
+                f"{float(gt_t[-1])!r}] s): ground truth and log do not overlap"
+            )
     t0 = cfg.initial_time
     if t0 is not None and obs_t[0] < t0:
         raise ValueError(
