@@ -181,8 +181,19 @@ class Estimates:
         times, poses, covs, kind, dets = (a[order] for a in (times, poses, covs, kind, dets))
         last = np.append(times[1:] != times[:-1], True)
         times, poses, covs, kind, dets = (a[last] for a in (times, poses, covs, kind, dets))
-        # the step that follows each row
+        # a step that starts where no step ended (after a stretch without controls, where
+        # the vehicle holds still) gets a row too: the estimate held since the row before
         starts = np.asarray(epochs.step_start, float)[real]
+        extra = np.setdiff1d(starts, times)
+        if len(extra):
+            r = np.clip(np.searchsorted(times, extra, side="right") - 1, 0, len(times) - 1)
+            times = np.concatenate([times, extra])
+            poses, covs = np.concatenate([poses, poses[r]]), np.concatenate([covs, covs[r]])
+            kind = np.concatenate([kind, np.full(len(extra), PREDICTION)])
+            dets = np.concatenate([dets, np.zeros(len(extra), dets.dtype)])
+            o = np.argsort(times, kind="stable")
+            times, poses, covs, kind, dets = (a[o] for a in (times, poses, covs, kind, dets))
+        # the step that follows each row
         controls = np.asarray(meas.controls, float)[real]
         srt = np.argsort(starts, kind="stable")
         starts, controls = starts[srt], controls[srt]
@@ -242,33 +253,17 @@ class Estimates:
         **Returns:** ``(pose (G, 3), cov (G, 3, 3), inside (G,))``; `inside` is False (and the
         estimate NaN) for times before the first row or after the last.
         """
-        import jax
-        import jax.numpy as jnp
-
-        from .filters import propagate_pose
+        from .filters import propagate_poses
 
         times = np.asarray(times, float)
         inside = (times >= self.t[0]) & (times <= self.t[-1])
         r = np.clip(np.searchsorted(self.t, times, side="right") - 1, 0, len(self.t) - 1)
         exact = self.t[r] == times
-        start = self.next_start[r]
-        h = np.where(
-            inside & ~exact & np.isfinite(start),
-            times - np.where(np.isfinite(start), start, 0.0),
-            0.0,
-        )
-        h = np.maximum(h, 0.0)  # before the next step starts the vehicle holds still
+        start = np.where(np.isfinite(self.next_start[r]), self.next_start[r], np.inf)
+        # over the step after row r, from its start on (before it the vehicle holds still)
+        h = np.where(inside & ~exact, np.maximum(times - start, 0.0), 0.0)
         u = np.where((h > 0)[:, None], np.nan_to_num(self.next_control[r]), 0.0)
-        one = jax.jit(
-            jax.vmap(
-                lambda x, P, u, h: jax.tree.map(
-                    lambda a: a[0], propagate_pose(motion, params, x, P, u[None], h[None])
-                )
-            )
-        )
-        pose, cov = one(
-            jnp.asarray(self.pose[r]), jnp.asarray(self.pose_cov[r]), jnp.asarray(u), jnp.asarray(h)
-        )
+        pose, cov = propagate_poses(motion, params, self.pose[r], self.pose_cov[r], u, h)
         pose, cov = np.array(pose), np.array(cov)
         pose[~inside] = np.nan
         cov[~inside] = np.nan
@@ -444,7 +439,8 @@ def rpe(
     positions only, ``(N, 2)``: ``translation`` is the point distance ``| |q_j - q_i| -
     |p_j - p_i| |`` (evo's ``point_distance``), and no rotation part. Both are invariant to a
     rigid motion of either trajectory, so no alignment enters. ``span`` gives the smallest and
-    largest actual path length or time of the pairs."""
+    largest actual path length or time of the pairs, ``pairs_over_twice_delta`` how many span
+    more than ``2 delta`` (sparse ground truth, or a gap in it)."""
     ref, est = _check_pair(ref, est, "rpe")
     i, j = rpe_pairs(ref, delta, unit, t)
     out: dict[str, Any] = {"delta": float(delta), "unit": unit, "pairs": int(len(i))}
@@ -457,6 +453,7 @@ def rpe(
             cum = np.asarray(t, float)
         span = cum[j] - cum[i]
         out["span"] = [float(span.min()), float(span.max())]
+        out["pairs_over_twice_delta"] = int(np.sum(span > 2 * delta))  # e.g. across a gap
     if ref.shape[1] >= 3:
         dq = _relative(ref[i], ref[j])
         dp = _relative(est[i], est[j])
@@ -589,14 +586,20 @@ def nees(
     P = np.asarray(cov, float)[:, :dof, :dof]
     values = np.full(len(e), np.nan)
     ok = np.zeros(len(e), bool)
-    for k in range(len(e)):  # one small solve per fix: numpy's batched LAPACK would do too
-        try:
-            L = np.linalg.cholesky(P[k])
-        except np.linalg.LinAlgError:
-            continue
-        w = np.linalg.solve(L, e[k])
-        values[k] = float(w @ w)
-        ok[k] = np.isfinite(values[k])
+    try:  # all positive definite: one batched factorisation
+        L = np.linalg.cholesky(P)
+        w = np.linalg.solve(L, e[..., None])[..., 0]
+        values, ok = np.sum(w * w, axis=-1), np.ones(len(e), bool)
+    except np.linalg.LinAlgError:  # some are not: one at a time
+        for k in range(len(e)):
+            try:
+                Lk = np.linalg.cholesky(P[k])
+            except np.linalg.LinAlgError:
+                continue
+            wk = np.linalg.solve(Lk, e[k])
+            values[k] = float(wk @ wk)
+            ok[k] = True
+    ok &= np.isfinite(values)
     a = (1 - confidence) / 2
     band = (chi2_ppf(a, dof), chi2_ppf(1 - a, dof))
     v = values[ok]

@@ -103,10 +103,14 @@ def errors(path, evaluation, *, title=""):
     if heading:
         dh = (G[:, 2] - P[:, 2] + np.pi) % (2 * np.pi) - np.pi
         series.append((np.degrees(dh), np.degrees(1.0) ** 2 * C[:, 2, 2], "heading error (deg)"))
+    # no line across a gap in the ground truth (more than 5 median intervals without a fix)
+    gap = np.diff(t) > 5 * np.median(np.diff(t)) if len(t) > 2 else np.zeros(0, bool)
+    cut = np.nonzero(gap)[0] + 1
+    tt = np.insert(t, cut, np.nan)
     for ax, (err, var, label) in zip(axes, series):
-        s2 = 2 * np.sqrt(np.clip(var, 0, None))
-        ax.fill_between(t, -s2, s2, color="tab:blue", alpha=0.2, lw=0, label="filter ±2σ")
-        ax.plot(t, err, color="tab:red", lw=0.8, label="error")
+        s2 = np.insert(2 * np.sqrt(np.clip(var, 0, None)), cut, np.nan)
+        ax.fill_between(tt, -s2, s2, color="tab:blue", alpha=0.2, lw=0, label="filter ±2σ")
+        ax.plot(tt, np.insert(err, cut, np.nan), color="tab:red", lw=0.8, label="error")
         for b0, b1 in ev.blind:
             ax.axvspan(b0, b1, color="0.6", alpha=0.3, lw=0)
         ax.set_ylabel(label)
@@ -117,7 +121,8 @@ def errors(path, evaluation, *, title=""):
     axes[-1].set_xlabel("time (s)")
     a = ev.report.get("ate", {})
     head = (
-        f"ATE {a['rmse']:.3f} m over {a['pairs']} fixes ({ev.report['alignment']['method']} alignment)"
+        f"ATE {a['rmse']:.3f} m over {a['pairs']} fixes ({ev.report['alignment']['method']} "
+        f"alignment); errors below with alignment {ev.report['nees']['alignment']['method']}"
         if a
         else ""
     )

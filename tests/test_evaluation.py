@@ -4,6 +4,8 @@ NEES against ground truth, and the montecarlo per-run figures."""
 import dataclasses
 import json
 import math
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -14,6 +16,12 @@ import pytest
 import jaxslam as js
 from jaxslam import evaluation as E, replay
 from jaxslam.data import read_log, simulation_log, write_log
+
+try:
+    from evo_check import evo_metric
+except ImportError:  # e.g. --import-mode=importlib: the tests folder is not on sys.path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from evo_check import evo_metric
 
 BLIND = (60.0, 70.0)  # seconds of the simulated log without any scan
 
@@ -284,41 +292,24 @@ def test_full_rate_estimates_cover_a_blind_stretch(blind_run):
     np.testing.assert_array_equal(p[2], est.pose[7])
 
 
-def _evo(ref_file, est_file, *, align=True, rpe=None, relation="translation_part"):
-    """evo's APE (or RPE, `rpe` = delta in metres) of two TUM files, its own API."""
-    from evo.core import metrics, sync
-    from evo.tools import file_interface
-
-    ref = file_interface.read_tum_trajectory_file(str(ref_file))
-    est = file_interface.read_tum_trajectory_file(str(est_file))
-    ref, est = sync.associate_trajectories(ref, est)
-    if align:
-        est.align(ref, correct_scale=False)
-    pr = getattr(metrics.PoseRelation, relation)
-    if rpe is None:
-        m = metrics.APE(pr)
-    else:
-        m = metrics.RPE(pr, delta=rpe, delta_unit=metrics.Unit.meters, pairs_from_reference=True)
-    m.process_data((ref, est))
-    return m.get_all_statistics()
-
-
 def test_ate_and_rpe_equal_evos(blind_run):
     pytest.importorskip("evo", reason="evo is the cross-check (pip install 'jaxslam[test]')")
     _, _, _, out, _ = blind_run
     ev = json.loads((out / "evaluation.json").read_text())
     # the fixes are scan times, so evo associates them with rows of the full-rate trajectory
     for est_file in ("trajectory.tum", "trajectory_at_groundtruth.tum"):
-        st = _evo(out / "groundtruth.tum", out / est_file)
+        st = evo_metric(out / "groundtruth.tum", out / est_file)
         for k in ("rmse", "mean", "median", "std", "min", "max"):
             assert ev["ate"][k] == pytest.approx(st[k], abs=1e-6), (est_file, k)
     for r in ev["rpe"]:
         if r["unit"] != "m":
             continue
-        st = _evo(out / "groundtruth.tum", out / "trajectory_at_groundtruth.tum", rpe=r["delta"])
+        st = evo_metric(
+            out / "groundtruth.tum", out / "trajectory_at_groundtruth.tum", rpe=r["delta"]
+        )
         assert r["translation"]["rmse"] == pytest.approx(st["rmse"], abs=1e-6)
         assert r["translation"]["max"] == pytest.approx(st["max"], abs=1e-6)
-        st = _evo(
+        st = evo_metric(
             out / "groundtruth.tum",
             out / "trajectory_at_groundtruth.tum",
             rpe=r["delta"],

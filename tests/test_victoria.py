@@ -1,10 +1,12 @@
 """Victoria Park: the acfr_ute model, the converter on the shared data (row counts, time base,
 units, bearing convention), a replay of the first minute, and (slow) the full run."""
 
+import importlib.util
 import json
 import math
 import os
 import pathlib
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +17,12 @@ import jaxslam as js
 from jaxslam import replay
 from jaxslam.data import read_log, victoria_park_log
 from jaxslam.data._victoria import dead_reckoning, load_victoria_park_raw
+
+try:
+    from evo_check import evo_metric
+except ImportError:  # e.g. --import-mode=importlib: the tests folder is not on sys.path
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+    from evo_check import evo_metric
 
 VP = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data" / "victoria_park"
 
@@ -218,8 +226,35 @@ def test_first_minute_replay_is_consistent(vp_log, tmp_path):
     assert 0.05 < s["nis_mean"] < 2.0
     assert s["updates"] > 0.7 * s["observations"] and s["updates"] > 1500
     assert s["ate_vs_groundtruth"] < 3.0 and s["ate_pairs"] > 150
-    tum = np.loadtxt(tmp_path / "out" / "trajectory.tum")
+    out = tmp_path / "out"
+    tum = np.loadtxt(out / "trajectory.tum")
     assert tum.shape[1] == 8 and np.all(np.diff(tum[:, 0]) > 0)
+    # full rate: a row at the start, every control row and every scan of the minute
+    log = read_log(short)
+    ct = log.control_t[(log.control_t > tum[0, 0]) & (log.control_t <= log.scan_times[-1])]
+    assert s["estimate_rows"] == len(tum) == 1 + len(np.union1d(ct, log.scan_times[1:]))
+    first = np.searchsorted(tum[:, 0], log.control_t[0])  # held still until the first control
+    assert tum[first, 0] == log.control_t[0] and np.all(tum[first, 1:] == tum[0, 1:])
+    # every GPS fix inside the minute is scored (none dropped for a gap), as evo scores them
+    ev = json.loads((out / "evaluation.json").read_text())
+    inside = (log.groundtruth_t >= tum[0, 0]) & (log.groundtruth_t <= tum[-1, 0])
+    assert ev["ate"]["pairs"] == inside.sum() == s["ate_pairs"]
+    assert ev["nees"]["dof"] == 2 and ev["rpe"][0]["relation"] == "point_distance"
+    if importlib.util.find_spec("evo") is None:
+        pytest.skip("evo is the ATE/RPE cross-check (pip install 'jaxslam[test]')")
+    st = evo_metric(out / "groundtruth.tum", out / "trajectory_at_groundtruth.tum")
+    for k in ("rmse", "mean", "median", "max"):
+        assert ev["ate"][k] == pytest.approx(st[k], abs=1e-6), k
+    for r in ev["rpe"]:
+        if r["unit"] == "m":
+            st = evo_metric(
+                out / "groundtruth.tum",
+                out / "trajectory_at_groundtruth.tum",
+                rpe=r["delta"],
+                relation="point_distance",
+            )
+            assert r["translation"]["rmse"] == pytest.approx(st["rmse"], abs=1e-6)
+            assert r["translation"]["max"] == pytest.approx(st["max"], abs=1e-6)
 
 
 @pytest.mark.slow

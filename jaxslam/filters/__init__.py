@@ -24,4 +24,8 @@ from ._fastslam import (
     FastSLAMInfo as FastSLAMInfo,
     FastSLAMState as FastSLAMState,
 )
-from ._pose import propagate_pose as propagate_pose, step_estimates as step_estimates
+from ._pose import (
+    propagate_pose as propagate_pose,
+    propagate_poses as propagate_poses,
+    step_estimates as step_estimates,
+)

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._misc import symmetrize
+from .._xla import METRICS_COMPILER_OPTIONS
 from ..models import AbstractMotionModel, NoiseParams
 from ..sim import Measurements
 
@@ -48,7 +49,9 @@ def propagate_pose(
     return jax.lax.scan(step, init, (jnp.asarray(controls, dtype), jnp.asarray(dt, dtype)))[1]
 
 
-@eqx.filter_jit
+# A few small kernels per step: compiled at XLA's optimisation level 0, half the compile time
+# of the default for a few milliseconds more of run time over a whole log.
+@eqx.filter_jit(compiler_options=METRICS_COMPILER_OPTIONS)
 def step_estimates(
     motion: AbstractMotionModel,
     params: NoiseParams,
@@ -80,3 +83,19 @@ def step_estimates(
     before_cov = jnp.concatenate([c0[None], pose_cov[:-1]])
     one = lambda x, P, u, h: propagate_pose(motion, params, x, P, u, h)  # noqa: E731
     return jax.vmap(one)(before, before_cov, data.controls, data.dt)
+
+
+@eqx.filter_jit(compiler_options=METRICS_COMPILER_OPTIONS)
+def propagate_poses(
+    motion: AbstractMotionModel,
+    params: NoiseParams,
+    pose: Float[Array, "G 3"],
+    cov: Float[Array, "G 3 3"],
+    control: Float[Array, "G c"],
+    dt: Float[Array, " G"],
+) -> tuple[Float[Array, "G 3"], Float[Array, "G 3 3"]]:
+    """`propagate_pose` of one step for each of ``G`` poses (vmapped): each pose and
+    covariance after its control held for its ``dt``."""
+    one = lambda x, P, u, h: propagate_pose(motion, params, x, P, u[None], h[None])  # noqa: E731
+    poses, covs = jax.vmap(one)(pose, cov, control, dt)
+    return poses[:, 0], covs[:, 0]
