@@ -77,10 +77,6 @@ def main(argv=None):
     steps = lambda: js.filters.step_estimates(  # noqa: E731
         filt.motion, params, trace.pose, trace.pose_cov, meas, init_pose=pose0, init_cov=cov0
     )
-    jax.clear_caches()
-    t0 = time.perf_counter()
-    jax.block_until_ready(steps())
-    steps_first = time.perf_counter() - t0
 
     def full_rate():
         sp, sc = steps()
@@ -103,12 +99,14 @@ def main(argv=None):
         rows["full rate"].append(_best(full_rate, 1))
         if has_truth:
             rows["evaluation"].append(_best(evaluate, 1))
+    in_replay = []
     for _ in range(min(args.repeats, 3)):
         out = tempfile.mkdtemp(dir=tmp)
         jax.clear_caches()  # compile as a first call would
         t0 = time.perf_counter()
-        replay.replay_job(log_dir, out, plots=False, seconds=args.seconds)
+        summary = replay.replay_job(log_dir, out, plots=False, seconds=args.seconds)
         rows["replay wall"].append(time.perf_counter() - t0)
+        in_replay.append(summary["estimates_seconds"])
     best = {k: min(v) if v else None for k, v in rows.items()}
     report = {
         "log": os.path.abspath(log_dir),
@@ -117,10 +115,10 @@ def main(argv=None):
         "steps_per_epoch": int(meas.dt.shape[1]),
         "estimate_rows": int(len(est.t)),
         "best_seconds": best,
-        "full_rate_first_call_seconds": steps_first,
+        "full_rate_in_replay_seconds": min(in_replay),
         "full_rate_over_filter": best["full rate"] / best["filter"],
         "full_rate_over_replay_wall": best["full rate"] / best["replay wall"],
-        "full_rate_first_call_over_replay_wall": steps_first / best["replay wall"],
+        "full_rate_in_replay_over_replay_wall": min(in_replay) / best["replay wall"],
         "devices": [str(d) for d in jax.devices()],
     }
     os.makedirs(args.out, exist_ok=True)
@@ -132,11 +130,12 @@ def main(argv=None):
     )
     for k, v in best.items():
         print(f"  {k:12s} {'-' if v is None else f'{v:.4f} s'}")
-    print(f"  full rate's first call (compile + run) {steps_first:.3f} s")
+    print(f"  full rate inside the replay (compile + run) {min(in_replay):.3f} s")
     print(
         f"  full rate / filter {report['full_rate_over_filter']:.3f}, "
         f"full rate / replay wall {report['full_rate_over_replay_wall']:.4f} "
-        f"(its first call: {report['full_rate_first_call_over_replay_wall']:.3f})"
+        f"(inside the replay, compile included: "
+        f"{report['full_rate_in_replay_over_replay_wall']:.3f})"
     )
 
 

@@ -447,8 +447,15 @@ def cmd_simulate(args) -> int:
         landmarks=np.asarray(scenario.landmarks),
         start_pose=np.asarray(scenario.params["start_pose"]),
     )
+    dest = args.out
+    if args.log is not None:
+        from .data import simulation_log, validate_log, write_log
+
+        write_log(args.log, simulation_log(scenario, d))
+        validate_log(args.log)
+        dest += f" and the log folder {args.log}"
     print(
-        f"simulated {scenario.num_epochs} epochs ({scenario.num_epochs * scenario.steps_per_epoch} steps) -> {args.out}"
+        f"simulated {scenario.num_epochs} epochs ({scenario.num_epochs * scenario.steps_per_epoch} steps) -> {dest}"
     )
     return 0
 
@@ -778,7 +785,16 @@ def cmd_replay(args) -> int:
         seconds=args.seconds,
         blocks=args.blocks,
     )
-    keys = ("seconds", "realtime_factor", "landmarks", "nis_mean", "ate_vs_groundtruth", "result")
+    keys = (
+        "seconds",
+        "realtime_factor",
+        "landmarks",
+        "nis_mean",
+        "ate_vs_groundtruth",
+        "ate_pairs",
+        "landmark_rmse",
+        "result",
+    )
     print(", ".join(f"{k} {s.get(k)}" for k in keys), f"-> {args.out}/")
     return 0 if not s.get("result") else 1
 
@@ -852,6 +868,12 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--float32", action="store_true")
     si.add_argument("--seed", type=int, default=0)
     si.add_argument("--out", default="sim.npz")
+    si.add_argument(
+        "--log",
+        metavar="DIR",
+        help="also write the run as a log folder (controls, observations with ids, ground "
+        "truth, landmarks: replay it with `jaxslam replay DIR`)",
+    )
     _compile_cache_args(si)
     si.set_defaults(func=cmd_simulate)
 

@@ -441,6 +441,7 @@ def replay_job(
         "result": res.result,
         "seconds": res.seconds,
         "compile_seconds": res.compile_seconds,
+        "estimates_seconds": res.estimates_seconds,
         "log_seconds": res.duration,
         "realtime_factor": res.duration / res.seconds if res.seconds > 0 else None,
         "landmarks": int(res.map_active.sum()),
