@@ -12,7 +12,8 @@ import numpy as np
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
-    """Yield a temporary path next to `path`; on success it replaces `path` atomically."""
+    """Yield a temporary path next to `path`; on success it replaces `path` atomically, the
+    file and the folder synced to disk first."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
@@ -21,10 +22,30 @@ def atomic_path(path: str | os.PathLike):
     try:
         yield tmp
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
+        _fsync(tmp)  # the data on disk before the name points at it
         os.replace(tmp, path)
+        _fsync(folder, directory=True)  # and the new name too
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _fsync(path: str, directory: bool = False) -> None:
+    """Flush a file's (or a folder's entries') data to disk, so that a power loss cannot leave a
+    renamed but empty file. File systems that cannot sync a folder are let be."""
+    try:
+        fd = os.open(path, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if directory else 0))
+    except OSError:
+        if directory:
+            return
+        raise
+    try:
+        os.fsync(fd)
+    except OSError:
+        if not directory:
+            raise
+    finally:
+        os.close(fd)
 
 
 def _umask() -> int:

@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 
+from ._text import INT_ID_MAX
+
 # EKF-SLAM variants (SLAM_REFERENCE §6) and the particle filters.
 EKF_VARIANTS = {
     "ekf": {},
@@ -20,12 +22,51 @@ EKF_VARIANTS = {
 FILTERS = [*EKF_VARIANTS, "fastslam1", "fastslam2"]
 
 
+# -- argument types: a bad value is an argparse error (exit code 2) naming the option ----------
+
+SEED_MAX = 2**63 - 1
+
+
+def _int_in(lo: int, hi: int | None = None, what: str = "an integer"):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text}")
+        return v
+
+    return parse
+
+
+def _float_in(lo: float = -math.inf, hi: float = math.inf, *, open_lo=False, what="a number"):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        if math.isnan(v) or v < lo or (open_lo and v == lo) or v > hi or math.isinf(v):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text}")
+        return v
+
+    return parse
+
+
+_positive_int = _int_in(1, what="a positive integer")
+_nonneg_int = _int_in(0, what="an integer >= 0")
+_seed = _int_in(0, SEED_MAX, what="an integer in [0, 2**63 - 1]")
+_positive_float = _float_in(0.0, open_lo=True, what="a finite number > 0")
+_nonneg_float = _float_in(0.0, what="a finite number >= 0")
+_fraction = _float_in(0.0, 1.0, open_lo=True, what="a number in (0, 1]")
+
+
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario (default: the embedded loop)")
     g.add_argument("--landmarks", metavar="CSV", help="landmark CSV with header x,y")
     g.add_argument("--waypoints", metavar="CSV", help="waypoint CSV with header x,y")
     g.add_argument("--config", metavar="JSON", help="JSON object overriding scenario parameters")
-    g.add_argument("--loops", type=int, help="loops of the waypoint list (default 1)")
+    g.add_argument("--loops", type=_positive_int, help="loops of the waypoint list (default 1)")
 
 
 def _scenario_argv(args) -> list[str]:
@@ -49,10 +90,12 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--iterations",
-        type=int,
+        type=_positive_int,
         help="measurement-update iterations of --filter iekf (default 3)",
     )
-    g.add_argument("--particles", type=int, default=100, help="FastSLAM particles (default 100)")
+    g.add_argument(
+        "--particles", type=_positive_int, default=100, help="FastSLAM particles (default 100)"
+    )
     g.add_argument(
         "--resample",
         default="systematic",
@@ -61,13 +104,15 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--resample-threshold",
-        type=float,
+        type=_fraction,
         default=0.75,
         help="resample when N_eff < threshold x particles (default 0.75)",
     )
     g.add_argument("--association", default="nn", choices=["known", "nn"])
     g.add_argument("--update", default="batch", choices=["batch", "sequential"])
-    g.add_argument("--capacity", type=int, help="landmark slots (default: number of landmarks)")
+    g.add_argument(
+        "--capacity", type=_positive_int, help="landmark slots (default: number of landmarks)"
+    )
     g.add_argument("--heading-sensor", action="store_true", help="fuse a known heading (0.01 deg)")
     g.add_argument(
         "--inflate-noise", action="store_true", help="filter noise 2Q, 8R (the reference option)"
@@ -107,14 +152,12 @@ def _build_scenario(args):
     if args.loops is not None:
         overrides["loops"] = args.loops
     if (args.landmarks is None) != (args.waypoints is None):
-        raise SystemExit("jaxslam: error: --landmarks and --waypoints go together")
+        raise ValueError("--landmarks and --waypoints go together")
     if args.landmarks:
         lm = overrides.pop("landmarks", None)
         wp = overrides.pop("waypoints", None)
         if lm is not None or wp is not None:
-            raise SystemExit(
-                "jaxslam: error: landmarks/waypoints given both in --config and as CSV"
-            )
+            raise ValueError("landmarks/waypoints given both in --config and as CSV")
         return load_scenario(args.landmarks, args.waypoints, **overrides)
     if "landmarks" in overrides or "waypoints" in overrides:
         return Scenario.from_dict({**scenarios.loop().config, **overrides})
@@ -126,7 +169,7 @@ def _build_filter(args, scenario):
 
     iterations = getattr(args, "iterations", None)
     if iterations is not None and args.filter != "iekf":
-        raise SystemExit("jaxslam: error: --iterations goes with --filter iekf")
+        raise ValueError("--iterations goes with --filter iekf")
     if args.filter in EKF_VARIANTS:
         kw = dict(EKF_VARIANTS[args.filter])
         if args.filter == "iekf":
@@ -141,9 +184,9 @@ def _build_filter(args, scenario):
             **kw,
         )
     if getattr(args, "blocks", 0):
-        raise SystemExit("jaxslam: error: --blocks is only implemented for the EKFs")
+        raise ValueError("--blocks is only implemented for the EKFs")
     if args.heading_sensor:
-        raise SystemExit("jaxslam: error: --heading-sensor is only implemented for the EKFs")
+        raise ValueError("--heading-sensor is only implemented for the EKFs")
     return FastSLAM.from_scenario(
         scenario,
         capacity=args.capacity,
@@ -192,15 +235,13 @@ def _env_int(name: str) -> int | None:
     try:
         return int(v)
     except ValueError:
-        raise SystemExit(
-            f"jaxslam: error: environment variable {name}={v!r} is not an integer"
-        ) from None
+        raise ValueError(f"environment variable {name}={v!r} is not an integer") from None
 
 
 def _cpu_devices_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cpu-devices",
-        type=int,
+        type=_positive_int,
         metavar="N",
         help="on a CPU, split the runs over N devices, one per core (default: the cores this "
         "process may use, os.sched_getaffinity; 1 under --distributed; JAX_NUM_CPU_DEVICES or "
@@ -272,7 +313,7 @@ def _set_cpu_devices(args) -> None:
 
     n = args.cpu_devices
     if n is not None and n < 1:
-        raise SystemExit(f"jaxslam: error: --cpu-devices must be >= 1, got {n}")
+        raise ValueError(f"--cpu-devices must be >= 1, got {n}")
     if n is None:
         flags = os.environ.get("XLA_FLAGS", "")
         if "JAX_NUM_CPU_DEVICES" in os.environ or "force_host_platform_device_count" in flags:
@@ -284,16 +325,10 @@ def _set_cpu_devices(args) -> None:
         jax.config.update("jax_num_cpu_devices", int(n))
     except RuntimeError:
         if args.cpu_devices is not None and len(jax.devices("cpu")) != args.cpu_devices:
-            raise SystemExit(
-                f"jaxslam: error: --cpu-devices {args.cpu_devices}: JAX has already started "
+            raise ValueError(
+                f"--cpu-devices {args.cpu_devices}: JAX has already started "
                 f"in this process with {len(jax.devices('cpu'))} CPU device(s)"
             ) from None
-
-
-def _clear_chunks(folder: str) -> None:
-    for name in os.listdir(folder):
-        if name == "study.json" or (name.startswith("chunk-") and name.endswith(".npz")):
-            os.unlink(os.path.join(folder, name))
 
 
 def cmd_montecarlo(args) -> int:
@@ -304,7 +339,7 @@ def cmd_montecarlo(args) -> int:
     from .montecarlo import montecarlo
 
     if args.runs < 1:
-        raise SystemExit(f"jaxslam: error: --runs must be >= 1, got {args.runs}")
+        raise ValueError(f"--runs must be >= 1, got {args.runs}")
     import jax
 
     if args.distributed or args.coordinator:
@@ -325,8 +360,6 @@ def cmd_montecarlo(args) -> int:
         jax.distributed.initialize(**kw)
     lead = jax.process_index() == 0
     checkpoint = args.checkpoint or os.path.join(args.out, "chunks")
-    if not args.resume and lead and os.path.isdir(checkpoint):
-        _clear_chunks(checkpoint)  # a run without --resume starts the study afresh
     scenario = _build_scenario(args)
     filt = _build_filter(args, scenario)
     params = _filter_noise(args, scenario)
@@ -340,6 +373,7 @@ def cmd_montecarlo(args) -> int:
         progress=None if (args.quiet or not lead) else _Progress("montecarlo"),
         checkpoint_dir=checkpoint,
         resume=args.resume,
+        overwrite=args.overwrite,
     )
     if not lead:  # process 0 writes the outputs
         return 0
@@ -422,7 +456,15 @@ def cmd_montecarlo(args) -> int:
         f"({fmt(s['run_epochs_per_second'], '.0f')} run-epochs/s, {s['resumed_runs']} runs "
         f"resumed). -> {out}/"
     )
-    return 0
+    failed = s["failed_runs"] / s["runs"]
+    if failed > args.max_failed:
+        print(
+            f"jaxslam: study failed: {s['failed_runs']} of {s['runs']} runs failed "
+            f"({', '.join(s['failure_reasons'])}), more than --max-failed {args.max_failed:g}",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 def cmd_simulate(args) -> int:
@@ -466,54 +508,74 @@ def load_measurements_npz(path: str):
 
     from .sim import Measurements
 
+    if not os.path.lexists(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise ValueError(f"{path}: is a directory, not an .npz file")
     try:
-        f = np.load(path)
-    except FileNotFoundError:
-        raise SystemExit(f"jaxslam: error: {path}: no such file") from None
-    except Exception as e:  # noqa: BLE001 - report any unreadable file plainly
-        raise SystemExit(f"jaxslam: error: {path}: not a readable .npz file ({e})") from None
-    for k in ("controls", "z", "valid"):
+        with open(path, "rb") as fh, np.load(fh) as z:  # closed even if np.load fails
+            f = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - a zero-length, truncated or foreign file
+        raise ValueError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from None
+    for k in ("controls", "z", "valid", "dt"):
         if k not in f:
-            raise SystemExit(f"jaxslam: error: {path}: missing array `{k}`")
-    controls = np.asarray(f["controls"], dtype=float)
-    z = np.asarray(f["z"], dtype=float)
-    valid = np.asarray(f["valid"])
+            raise ValueError(f"{path}: missing array `{k}`")
+
+    def floats(k):
+        a = f[k]
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise ValueError(f"{path}: `{k}` must be numbers, got dtype {a.dtype}")
+        return np.asarray(a, dtype=float)
+
+    controls, z, dt = floats("controls"), floats("z"), floats("dt")
+    valid = f["valid"]
     if controls.ndim != 3:
-        raise SystemExit(
-            f"jaxslam: error: {path}: `controls` must be (K, S, 2), got {controls.shape}"
-        )
-    if z.ndim != 3 or z.shape[2] != 2 or z.shape[0] != controls.shape[0]:
-        raise SystemExit(
-            f"jaxslam: error: {path}: `z` must be (K={controls.shape[0]}, M, 2), got {z.shape}"
-        )
-    if valid.shape != z.shape[:2]:
-        raise SystemExit(
-            f"jaxslam: error: {path}: `valid` must be {z.shape[:2]}, got {valid.shape}"
-        )
+        raise ValueError(f"{path}: `controls` must be (K, S, 2), got {controls.shape}")
     K, S = controls.shape[:2]
-    dt = np.asarray(f["dt"], dtype=float) if "dt" in f else None
-    if dt is None:
-        raise SystemExit(
-            f"jaxslam: error: {path}: missing array `dt` (step lengths, shape ({K}, {S}))"
+    if z.ndim != 3 or z.shape[2] != 2 or z.shape[0] != K:
+        raise ValueError(f"{path}: `z` must be (K={K}, M, 2), got {z.shape}")
+    if valid.shape != z.shape[:2]:
+        raise ValueError(f"{path}: `valid` must be {z.shape[:2]}, got {valid.shape}")
+    if valid.dtype != np.bool_ and not (
+        np.issubdtype(valid.dtype, np.integer) and np.isin(valid, (0, 1)).all()
+    ):
+        raise ValueError(f"{path}: `valid` must be boolean (or 0/1), got dtype {valid.dtype}")
+    if dt.shape != (K, S):
+        raise ValueError(f"{path}: `dt` must be ({K}, {S}) (step lengths), got {dt.shape}")
+    ids = f["ids"] if "ids" in f else np.full(z.shape[:2], -1)
+    if ids.shape != z.shape[:2] or not np.issubdtype(ids.dtype, np.integer):
+        raise ValueError(
+            f"{path}: `ids` must be integers of shape {z.shape[:2]}, got {ids.dtype} {ids.shape}"
         )
-    ids = np.asarray(f["ids"]) if "ids" in f else np.full(z.shape[:2], -1)
-    heading = np.asarray(f["heading"], dtype=float) if "heading" in f else np.zeros(K)
+    if ids.size and (ids.min() < -1 or ids.max() > INT_ID_MAX):
+        k = int(np.argmax(((ids < -1) | (ids > INT_ID_MAX)).any(axis=-1)))
+        raise ValueError(
+            f"{path}: `ids` at epoch {k}: an id must be -1 (unknown) or in [0, {INT_ID_MAX}]"
+        )
+    heading = floats("heading") if "heading" in f else np.zeros(K)
+    if heading.shape != (K,):
+        raise ValueError(f"{path}: `heading` must be ({K},), got {heading.shape}")
+    for k, shape in (("start_pose", (3,)), ("t", (K,))):
+        if k in f and (floats(k).shape != shape or not np.isfinite(floats(k)).all()):
+            raise ValueError(f"{path}: `{k}` must be {shape} finite numbers, got {f[k].shape}")
+    valid = valid.astype(bool)
     bad = [
-        ("controls", ~np.isfinite(controls).all(axis=(1, 2))),
-        ("dt", ~np.isfinite(dt).all(axis=-1) | (dt < 0).any(axis=-1)),
-        ("z", (valid & ~np.isfinite(z).all(axis=-1)).any(axis=-1)),
-        ("z range", (valid & (z[..., 0] < 0)).any(axis=-1)),
+        ("controls", ~np.isfinite(controls).all(axis=(1, 2)), "NaN/inf"),
+        ("dt", ~np.isfinite(dt).all(axis=-1), "NaN/inf"),
+        ("dt", (dt < 0).any(axis=-1), "a negative step length"),
+        ("z", (valid & ~np.isfinite(z).all(axis=-1)).any(axis=-1), "NaN/inf"),
+        ("z", (valid & (z[..., 0] < 0)).any(axis=-1), "a negative range"),
+        ("heading", ~np.isfinite(heading), "NaN/inf"),
     ]
-    for name, rows in bad:
+    for name, rows, what in bad:
         if rows.any():
             k = int(np.argmax(rows))
-            what = "a negative range" if name == "z range" else "NaN/inf"
-            raise SystemExit(f"jaxslam: error: {path}: `{name.split()[0]}` has {what} at epoch {k}")
+            raise ValueError(f"{path}: `{name}` has {what} at epoch {k}")
     meas = Measurements(
         jnp.asarray(controls),
         jnp.asarray(dt),
         jnp.asarray(z),
-        jnp.asarray(valid.astype(bool)),
+        jnp.asarray(valid),
         jnp.asarray(ids.astype(np.int32)),
         jnp.asarray(heading),
     )
@@ -530,9 +592,17 @@ def cmd_filter(args) -> int:
         args.association == "known"
         and not (np.asarray(meas.ids)[np.asarray(meas.valid)] >= 0).all()
     ):
-        raise SystemExit(
-            "jaxslam: error: --association known needs `ids` >= 0 for every valid observation"
-        )
+        raise ValueError("--association known needs `ids` >= 0 for every valid observation")
+    id_table = None
+    if args.association == "known":  # slot = id: ids with holes are mapped to dense slots
+        import equinox as eqx
+        import jax.numpy as jnp
+
+        from .filters import compact_ids
+
+        slots, id_table = compact_ids(meas.ids)
+        if id_table is not None:
+            meas = eqx.tree_at(lambda m: m.ids, meas, jnp.asarray(slots))
     cap = args.capacity
     if cap is None:
         cap = int(max(scenario.num_landmarks, np.asarray(meas.ids).max(initial=-1) + 1, 1))
@@ -540,8 +610,8 @@ def cmd_filter(args) -> int:
             cap = max(cap, int(np.asarray(meas.valid).sum(axis=1).max(initial=0)) * 8, 64)
     args.capacity = cap
     if args.filter == "ekf-ideal":
-        raise SystemExit(
-            "jaxslam: error: --filter ekf-ideal needs the true course at every control step, "
+        raise ValueError(
+            "--filter ekf-ideal needs the true course at every control step, "
             "which only a simulated study has: use `jaxslam montecarlo --filter ekf-ideal`"
         )
     filt = _build_filter(args, scenario)
@@ -555,6 +625,9 @@ def cmd_filter(args) -> int:
     from ._solution import RESULTS, result_name
 
     means, covs, active, ids = filt.map_estimate(tr.final_state)
+    if id_table is not None:  # the data's own ids
+        ids = np.asarray(ids)
+        ids = np.where(ids >= 0, id_table[np.maximum(ids, 0)], ids)
     write_npz(
         args.out,
         t=np.asarray(f["t"]) if "t" in f else np.arange(1, meas.num_epochs + 1, dtype=float),
@@ -584,9 +657,9 @@ def cmd_tune(args) -> int:
     if args.log is not None:
         return _tune_log(args)
     if args.fit_noise != "all" or args.log_config is not None:
-        raise SystemExit("jaxslam: error: --fit-noise and --log-config need a LOG folder")
+        raise ValueError("--fit-noise and --log-config need a LOG folder")
     if args.seconds is not None:
-        raise SystemExit("jaxslam: error: --seconds goes with a LOG to tune on")
+        raise ValueError("--seconds goes with a LOG to tune on")
     scenario = _build_scenario(args)
     t0 = time.perf_counter()
     report = tune_job(
@@ -610,18 +683,20 @@ def cmd_tune(args) -> int:
     for k in ("true", "initial", "fitted"):
         if k in report:
             print(f"  {k:>8}: {report[k]}")
-    return 0
+    if not report.get("success", True):
+        print(f"jaxslam: the fit did not converge: {report.get('result')}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 def _tune_log(args) -> int:
     from .replay import tune_log
 
     if args.landmarks or args.waypoints or args.config or args.loops is not None:
-        raise SystemExit("jaxslam: error: scenario options do not apply when tuning on a log")
+        raise ValueError("scenario options do not apply when tuning on a log")
     if args.loss != "nll" or args.fit_range_bias or args.fit_wheelbase:
-        raise SystemExit(
-            "jaxslam: error: on a log only --loss nll and --fit-steering-bias are available "
-            "(no ground truth)"
+        raise ValueError(
+            "on a log only --loss nll and --fit-steering-bias are available (no ground truth)"
         )
     t0 = time.perf_counter()
     r = tune_log(
@@ -654,12 +729,11 @@ def cmd_bench(args) -> int:
 
     unknown = sorted(set(args.gradient_modes) - set(bench.GRADIENT_MODES))
     if unknown:
-        raise SystemExit(
-            f"jaxslam: error: unknown --gradient-modes {unknown}; choose from "
-            f"{list(bench.GRADIENT_MODES)}"
+        raise ValueError(
+            f"unknown --gradient-modes {unknown}; choose from {list(bench.GRADIENT_MODES)}"
         )
     if args.gradient_runs < 0:
-        raise SystemExit(f"jaxslam: error: --gradient-runs must be >= 0, got {args.gradient_runs}")
+        raise ValueError(f"--gradient-runs must be >= 0, got {args.gradient_runs}")
     # In-process compile times are first compiles: no persistent cache (not even one set
     # through JAX_COMPILATION_CACHE_DIR); `fresh_process_compile` measures the cache.
     jax.config.update("jax_enable_compilation_cache", False)
@@ -778,6 +852,7 @@ def cmd_replay(args) -> int:
         max_steps=args.max_steps,
         min_range=args.min_range,
         max_range=args.max_range,
+        max_dt=args.max_dt,
         num_particles=args.particles,
         seed=args.seed,
         plots=not args.no_plots,
@@ -838,9 +913,11 @@ def build_parser() -> argparse.ArgumentParser:
     mc = sub.add_parser("montecarlo", help="Monte Carlo consistency study (the main job)")
     _scenario_args(mc)
     _filter_args(mc)
-    mc.add_argument("--runs", type=int, default=100)
-    mc.add_argument("--seed", type=int, default=0)
-    mc.add_argument("--chunk-size", type=int, help="runs per compiled chunk (memory bound)")
+    mc.add_argument("--runs", type=_positive_int, default=100)
+    mc.add_argument("--seed", type=_seed, default=0)
+    mc.add_argument(
+        "--chunk-size", type=_positive_int, help="runs per compiled chunk (memory bound)"
+    )
     mc.add_argument("--out", default="out", help="output folder (default ./out)")
     mc.add_argument("--quiet", action="store_true", help="no progress bar")
     mc.add_argument(
@@ -851,14 +928,27 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument(
         "--resume", action="store_true", help="continue an interrupted study from its chunks"
     )
+    mc.add_argument(
+        "--max-failed",
+        type=_float_in(0.0, 1.0, what="a fraction in [0, 1]"),
+        default=0.1,
+        metavar="FRACTION",
+        help="exit with code 1 when more than this fraction of the runs failed (default 0.1)",
+    )
+    mc.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete the chunks of another or unfinished study in the checkpoint folder and "
+        "start afresh (without it such a folder is refused)",
+    )
     d = mc.add_argument_group(
         "multi-host (jax.distributed; or set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
         "JAX_PROCESS_ID; on SLURM/TPU pods plain --distributed auto-detects)"
     )
     d.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize()")
     d.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
-    d.add_argument("--num-processes", type=int)
-    d.add_argument("--process-id", type=int)
+    d.add_argument("--num-processes", type=_positive_int)
+    d.add_argument("--process-id", type=_nonneg_int)
     _cpu_devices_args(mc)
     _compile_cache_args(mc)
     mc.set_defaults(func=cmd_montecarlo)
@@ -866,7 +956,7 @@ def build_parser() -> argparse.ArgumentParser:
     si = sub.add_parser("simulate", help="simulate one run to an .npz")
     _scenario_args(si)
     si.add_argument("--float32", action="store_true")
-    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--seed", type=_seed, default=0)
     si.add_argument("--out", default="sim.npz")
     si.add_argument(
         "--log",
@@ -881,7 +971,7 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(fi)
     _filter_args(fi)
     fi.add_argument("--data", required=True, help="measurements .npz (see README)")
-    fi.add_argument("--seed", type=int, default=0, help="PRNG seed of particle filters")
+    fi.add_argument("--seed", type=_seed, default=0, help="PRNG seed of particle filters")
     fi.add_argument("--out", default="est.npz")
     _compile_cache_args(fi)
     fi.set_defaults(func=cmd_filter)
@@ -893,8 +983,12 @@ def build_parser() -> argparse.ArgumentParser:
         "write them as OUT/log.json (replay with --config OUT/log.json).",
     )
     tu.add_argument("log", nargs="?", help="a log folder to tune on (default: simulate)")
-    tu.add_argument("--seconds", type=float, help="LOG: fit on the first SECONDS of the log")
-    tu.add_argument("--capacity", type=int, help="LOG: landmark slots (default: the log's)")
+    tu.add_argument(
+        "--seconds", type=_positive_float, help="LOG: fit on the first SECONDS of the log"
+    )
+    tu.add_argument(
+        "--capacity", type=_positive_int, help="LOG: landmark slots (default: the log's)"
+    )
     tu.add_argument(
         "--fit-noise",
         default="all",
@@ -905,14 +999,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--log-config", help="LOG: start from this log.json instead of the log's (continue a fit)"
     )
     _scenario_args(tu)
-    tu.add_argument("--runs", type=int, default=50)
-    tu.add_argument("--seed", type=int, default=0)
+    tu.add_argument("--runs", type=_positive_int, default=50)
+    tu.add_argument("--seed", type=_seed, default=0)
     tu.add_argument(
         "--association",
         choices=["known", "nn"],
         help="default: known for simulated runs, nn for a log",
     )
-    tu.add_argument("--start-factor", type=float, default=3.0, help="initial sigmas x this")
+    tu.add_argument(
+        "--start-factor", type=_positive_float, default=3.0, help="initial sigmas x this"
+    )
     tu.add_argument("--fit-steering-bias", action="store_true")
     tu.add_argument("--fit-range-bias", action="store_true")
     tu.add_argument("--fit-wheelbase", action="store_true")
@@ -924,7 +1020,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-iterations",
         "--max-steps",
         dest="max_steps",
-        type=int,
+        type=_positive_int,
         default=100,
         help="solver iterations (--max-steps: the old name; replay's --max-steps is control "
         "steps per scan)",
@@ -940,20 +1036,20 @@ def build_parser() -> argparse.ArgumentParser:
         "numpy comparison is experiments/bench_montecarlo.py). Writes OUT/bench.json.",
     )
     _scenario_args(be)
-    be.add_argument("--runs", type=int, nargs="+", default=[1, 10, 100, 1000])
+    be.add_argument("--runs", type=_positive_int, nargs="+", default=[1, 10, 100, 1000])
     be.add_argument(
         "--blocks",
-        type=int,
+        type=_nonneg_int,
         nargs="+",
         default=[0, 3],
         help="main job with each number of EKF leading blocks (default 0 3, side by side)",
     )
-    be.add_argument("--capacity", type=int, nargs="+", default=[35, 100, 300, 1000])
-    be.add_argument("--capacity-runs", type=int, nargs="+", default=[1, 100])
-    be.add_argument("--epochs", type=int, default=50, help="epochs of the capacity study")
+    be.add_argument("--capacity", type=_positive_int, nargs="+", default=[35, 100, 300, 1000])
+    be.add_argument("--capacity-runs", type=_positive_int, nargs="+", default=[1, 100])
+    be.add_argument("--epochs", type=_positive_int, default=50, help="epochs of the capacity study")
     be.add_argument(
         "--gradient-runs",
-        type=int,
+        type=_nonneg_int,
         default=10,
         help="runs of the gradient-vs-forward row (jaxslam.bench.gradient_cost; 0 skips it)",
     )
@@ -992,16 +1088,34 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("log", help="log folder (log.json, controls.csv, observations.csv, ...)")
     rp.add_argument("--filter", default="ekf", choices=["ekf", "fastslam2"])
     rp.add_argument("--association", default="nn", choices=["known", "nn", "jcbb"])
-    rp.add_argument("--capacity", type=int)
-    rp.add_argument("--particles", type=int, default=100)
-    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--capacity", type=_positive_int)
+    rp.add_argument("--particles", type=_positive_int, default=100)
+    rp.add_argument("--seed", type=_seed, default=0)
     rp.add_argument("--update", default="batch", choices=["batch", "sequential"])
-    rp.add_argument("--gate-accept", type=float, help="NIS gate to associate (default: log's, 4)")
-    rp.add_argument("--gate-new", type=float, help="NIS gate for a new landmark (log's, 25)")
-    rp.add_argument("--max-steps", type=int, help="control steps per scan (default: the log's)")
-    rp.add_argument("--min-range", type=float, help="use only observations at least this far")
-    rp.add_argument("--max-range", type=float, help="use only observations at most this far")
-    rp.add_argument("--seconds", type=float, help="replay only the first SECONDS of the log")
+    rp.add_argument(
+        "--gate-accept", type=_nonneg_float, help="NIS gate to associate (default: log's, 4)"
+    )
+    rp.add_argument(
+        "--gate-new", type=_nonneg_float, help="NIS gate for a new landmark (log's, 25)"
+    )
+    rp.add_argument(
+        "--max-steps", type=_positive_int, help="control steps per scan (default: the log's)"
+    )
+    rp.add_argument(
+        "--min-range", type=_nonneg_float, help="use only observations at least this far"
+    )
+    rp.add_argument(
+        "--max-range", type=_positive_float, help="use only observations at most this far"
+    )
+    rp.add_argument(
+        "--max-dt",
+        type=_positive_float,
+        help="the longest control step accepted, in seconds (default: the log's filter.max_dt, "
+        "else 60): a longer one is refused as a gap in the log",
+    )
+    rp.add_argument(
+        "--seconds", type=_positive_float, help="replay only the first SECONDS of the log"
+    )
     rp.add_argument(
         "--blocks",
         type=_blocks_arg,
@@ -1042,7 +1156,7 @@ def build_parser() -> argparse.ArgumentParser:
         "ground truth's)",
     )
     ev.add_argument(
-        "--gate", type=float, default=2.0, help="map matching gate in metres (default 2)"
+        "--gate", type=_positive_float, default=2.0, help="map matching gate in metres (default 2)"
     )
     ev.add_argument("--no-plots", action="store_true", help="skip errors.png")
     ev.add_argument("--out", help="output folder (default: RUN)")
@@ -1050,21 +1164,82 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# The outputs of each command: (attribute, "dir" or "file", option), checked before any work.
+_OUTPUTS = {
+    "montecarlo": [("out", "dir", "--out"), ("checkpoint", "dir", "--checkpoint")],
+    "simulate": [("out", "file", "--out"), ("log", "dir", "--log")],
+    "filter": [("out", "file", "--out")],
+    "tune": [("out", "dir", "--out")],
+    "bench": [("out", "dir", "--out")],
+    "convert": [("out", "dir", "--out")],
+    "replay": [("out", "dir", "--out")],
+    "evaluate": [("out", "dir", "--out")],
+}
+
+
+def check_output(path: str, kind: str, option: str = "output") -> None:
+    """Refuse, before any work, an output `path` that cannot be written: a folder (`kind`
+    ``"dir"``) that is an existing file, a file that is an existing folder, or a place this
+    process may not write (permissions, a read-only file system)."""
+    path = os.fspath(path)
+    if os.path.lexists(path):
+        if kind == "dir" and not os.path.isdir(path):
+            raise ValueError(f"{option} {path}: an existing file, not a folder")
+        if kind == "file" and os.path.isdir(path):
+            raise ValueError(f"{option} {path}: an existing folder, not a file")
+        if kind == "file" and not os.path.exists(path):
+            raise ValueError(f"{option} {path}: a broken symbolic link")
+    where = os.path.abspath(path) if kind == "dir" else os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(where):  # the nearest folder that exists
+        parent = os.path.dirname(where)
+        if parent == where:
+            break
+        where = parent
+    if not os.path.isdir(where):
+        raise ValueError(f"{option} {path}: {where} is a file, not a folder")
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise ValueError(
+            f"{option} {path}: cannot write in {where} (permissions or a read-only file system)"
+        )
+
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+"""Exit codes: success; a filter or study that ran and failed; bad arguments or input
+(argparse's convention); an internal error (a bug: please report it with the traceback)."""
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    import jax
-
-    if not getattr(args, "float32", False):
-        jax.config.update("jax_enable_x64", True)
-    if hasattr(args, "cpu_devices"):
-        _set_cpu_devices(args)
-    if hasattr(args, "compile_cache"):
-        _set_compile_cache(args)
     try:
+        for attr, kind, option in _OUTPUTS.get(args.command, []):
+            if getattr(args, attr, None) is not None:
+                check_output(getattr(args, attr), kind, option)
+        import jax
+
+        if not getattr(args, "float32", False):
+            jax.config.update("jax_enable_x64", True)
+        if hasattr(args, "cpu_devices"):
+            _set_cpu_devices(args)
+        if hasattr(args, "compile_cache"):
+            _set_compile_cache(args)
         return args.func(args)
     except (ValueError, FileNotFoundError) as e:
         print(f"jaxslam: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(
+            "jaxslam: interrupted (finished chunks are kept: --resume continues)", file=sys.stderr
+        )
+        return 130
+    except Exception:  # noqa: BLE001 - anything else is a bug of ours
+        import traceback
+
+        traceback.print_exc()
+        print(
+            "jaxslam: internal error (exit code 3): the traceback above is a bug, please report it",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

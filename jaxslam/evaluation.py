@@ -230,9 +230,9 @@ class Estimates:
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{path}: no such file (`jaxslam replay` writes it)")
         try:
-            with np.load(path) as z:
+            with open(path, "rb") as fh, np.load(fh) as z:
                 d = {f.name: z[f.name] for f in dataclasses.fields(cls) if f.name in z}
-        except (OSError, ValueError) as e:
+        except Exception as e:  # noqa: BLE001 - a zero-length, truncated or foreign file
             raise ValueError(f"{path}: not a readable .npz ({e})") from None
         missing = [f.name for f in dataclasses.fields(cls) if f.name not in d]
         if missing:
@@ -905,7 +905,7 @@ def read_map_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """The estimated map of a run folder's ``map.csv``: ``(xy (N, 2), true_id (N,))``
     (``-1`` where the id is unknown)."""
     path = os.fspath(path)
-    from .data._log import _read_table
+    from .data._csv import _read_table
 
     tab, _ = _read_table(
         path, ("id", "x", "y"), ("true_id", "var_x", "cov_xy", "var_y"), integer=("id", "true_id")

@@ -9,6 +9,7 @@ import json
 import os
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -349,6 +350,7 @@ def montecarlo(
     progress: Callable[[int, int], None] | None = None,
     checkpoint_dir: str | os.PathLike | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     devices: list | None = None,
 ) -> MonteCarloResult:
     """Run a Monte Carlo study: ``runs`` independent simulations of `scenario`, each filtered.
@@ -368,7 +370,9 @@ def montecarlo(
     Durability: with `checkpoint_dir`, every finished chunk is written there atomically; with
     ``resume=True`` the chunks already there are loaded instead of recomputed (the directory
     records a fingerprint of the study and refuses a different one), and the final result is
-    the same as an uninterrupted study.
+    the same as an uninterrupted study. Without it, a folder that holds another study or an
+    unfinished run of this one is refused unless ``overwrite=True`` (a finished run of the
+    same study is computed again); a chunk file that cannot be read is computed again.
 
     **Arguments:**
 
@@ -382,7 +386,7 @@ def montecarlo(
       on a CPU filter states of ~4 MiB that stay in cache); a chunk is padded to a multiple of
       the number of devices, so the chunks, and a study's checkpoints, do not depend on it.
     - `progress`: called as ``progress(done, runs)`` after each chunk.
-    - `checkpoint_dir`, `resume`: see above.
+    - `checkpoint_dir`, `resume`, `overwrite`: see above.
     - `devices`: the devices to shard runs over (default ``jax.local_devices()``; at most as
       many as a chunk has runs).
     """
@@ -412,7 +416,10 @@ def montecarlo(
         store = _ChunkStore(
             checkpoint_dir,
             _fingerprint(filt, params, scenario, sim_noise, key, runs, chunk_size),
+            bounds,
             resume=resume,
+            overwrite=overwrite,
+            lead=jax.process_index() == 0,
         )
     nproc, pid = jax.process_count(), jax.process_index()
     mine = [i for i in range(len(bounds)) if i % nproc == pid]
@@ -568,40 +575,105 @@ def _fingerprint(filt, params, scenario, sim_noise, key, runs, chunk_size) -> st
 
 
 class _ChunkStore:
-    """Finished chunks of one study, one atomically written ``.npz`` file each."""
+    """Finished chunks of one study, one atomically written ``.npz`` file each, and the study's
+    fingerprint in ``study.json``.
 
-    def __init__(self, folder, fingerprint: str, *, resume: bool):
+    A folder that holds another study, or an unfinished run of this one, is refused unless
+    `resume` (continue this study) or `overwrite` (delete its chunks and start afresh) says
+    what to do with it; a finished run of the same study is simply computed again. A chunk
+    file that cannot be read (zero length, truncated) counts as not finished: it is computed
+    again, with a warning."""
+
+    def __init__(
+        self, folder, fingerprint: str, bounds, *, resume: bool, overwrite=False, lead=True
+    ):
         self.folder = os.fspath(folder)
+        self.lead = lead  # under jax.distributed only process 0 clears and writes study.json
+        self._loaded: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+        if os.path.exists(self.folder) and not os.path.isdir(self.folder):
+            raise ValueError(f"{self.folder}: the checkpoint folder is an existing file")
         os.makedirs(self.folder, exist_ok=True)
         meta = os.path.join(self.folder, "study.json")
         if os.path.exists(meta):
-            with open(meta, encoding="utf-8") as f:
-                old = json.load(f).get("fingerprint")
-            if not resume:
-                raise ValueError(
-                    f"{self.folder} already holds a study's chunks: pass resume=True "
-                    "(CLI: --resume) to continue it, or choose an empty folder"
-                )
-            if old != fingerprint:
+            old = _read_fingerprint(meta)
+            done = sum(os.path.exists(self._path(a, b)) for a, b in bounds)
+            finished = old == fingerprint and done == len(bounds)
+            if resume and old != fingerprint and not overwrite:
                 raise ValueError(
                     f"{self.folder} holds chunks of a different study (other configuration, "
-                    "seed, runs or chunk size): refusing to mix them; choose another folder"
+                    "seed, runs or chunk size): refusing to mix them; choose another folder, "
+                    "or --overwrite to delete them"
                 )
+            if not resume and not finished and not overwrite:
+                what = (
+                    f"an unfinished run of this study ({done} of {len(bounds)} chunks): "
+                    "--resume continues it"
+                    if old == fingerprint
+                    else "the chunks of a different study"
+                )
+                raise ValueError(
+                    f"{self.folder} holds {what}; --overwrite deletes them and starts afresh"
+                )
+            if (not resume) or old != fingerprint:  # start afresh
+                self.clear()
+                self._write_meta(meta, fingerprint)
         else:
+            self.clear()
+            self._write_meta(meta, fingerprint)
+
+    def _write_meta(self, meta, fingerprint):
+        if self.lead:
             write_json(meta, {"fingerprint": fingerprint})
+
+    def clear(self) -> None:
+        if not self.lead:
+            return
+        for name in os.listdir(self.folder):
+            if name == "study.json" or (name.startswith("chunk-") and name.endswith(".npz")):
+                os.unlink(os.path.join(self.folder, name))
 
     def _path(self, start, stop):
         return os.path.join(self.folder, f"chunk-{start:08d}-{stop:08d}.npz")
 
     def has(self, start, stop) -> bool:
-        return os.path.exists(self._path(start, stop))
+        """Whether the chunk is finished: its file is there and can be read."""
+        path = self._path(start, stop)
+        if not os.path.exists(path):
+            return False
+        try:
+            with open(path, "rb") as fh, np.load(fh) as f:  # closed even if np.load fails
+                self._loaded[start, stop] = {k: f[k] for k in f.files}
+        except Exception as e:  # noqa: BLE001 - zero length, truncated, not an .npz
+            warnings.warn(
+                f"{path}: a finished chunk that cannot be read ({type(e).__name__}: {e}): "
+                "computing it again",
+                stacklevel=2,
+            )
+            os.unlink(path)
+            return False
+        return True
 
     def save(self, start, stop, chunk) -> None:
         write_npz(self._path(start, stop), **chunk)
 
     def load(self, start, stop) -> dict[str, np.ndarray]:
-        with np.load(self._path(start, stop)) as f:
-            return {k: f[k] for k in f.files}
+        if (start, stop) not in self._loaded and not self.has(start, stop):
+            raise ValueError(f"{self._path(start, stop)}: the chunk is not finished")
+        return self._loaded.pop((start, stop))
+
+
+def _read_fingerprint(meta: str) -> str | None:
+    try:
+        with open(meta, encoding="utf-8") as f:
+            obj = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(
+            f"{meta}: not a readable study record ({e}); it may be truncated: --overwrite "
+            "deletes the folder's chunks and starts afresh"
+        ) from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{meta}: not a study record (expected a JSON object)")
+    return obj.get("fingerprint")
 
 
 class _Accumulator:

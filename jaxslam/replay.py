@@ -88,6 +88,7 @@ def replay(
     max_steps: int | None = None,
     min_range: float | None = None,
     max_range: float | None = None,
+    max_dt: float | None = None,
     noise=None,
     num_particles: int = 100,
     seed: int = 0,
@@ -109,6 +110,7 @@ def replay(
     - `update`: ``"batch"`` or ``"sequential"`` EKF update.
     - `max_steps`: bound the control steps per epoch (`jaxslam.data.log_epochs`; default:
       the log's ``filter.max_steps``, else the largest number between two scans).
+    - `max_dt`: the longest control step accepted (`jaxslam.data.log_epochs`).
     - `min_range`, `max_range`: use only observations in this range (default: the log's
       ``filter`` section, else all).
     - `noise`: `NoiseParams` overriding the log's noise.
@@ -136,6 +138,7 @@ def replay(
         max_steps=max_steps,
         min_range=min_range,
         max_range=max_range,
+        max_dt=max_dt,
         noise=noise,
         num_particles=num_particles,
         seed=seed,
@@ -158,6 +161,9 @@ def replay(
     est = Estimates.from_run(ep, trace, step_pose, step_cov, pose0, cov0)
     t3 = time.perf_counter()
     means, covs, active, ids = filt.map_estimate(trace.final_state)
+    if "id_table" in st:  # the log's own ids of the known-association slots
+        ids = np.asarray(ids)
+        ids = np.where(ids >= 0, st.pop("id_table")[np.maximum(ids, 0)], ids)
     code = int(trace.result._value)
     dropped = int(np.asarray(trace.final_state.dropped))
     settings = {
@@ -220,6 +226,7 @@ def _setup(
     max_steps=None,
     min_range=None,
     max_range=None,
+    max_dt=None,
     noise=None,
     num_particles=100,
     seed=0,
@@ -227,6 +234,7 @@ def _setup(
 ):
     """The log, filter, noise, epochs, key, initial pose and covariance and the resolved
     settings of a replay (shared by `replay` and `tune_log`)."""
+    import equinox as eqx
     import jax.numpy as jnp
     import jax.random as jr
 
@@ -246,8 +254,14 @@ def _setup(
         )
     cfg = log.config
     max_steps = _resolve(log, "max_steps", max_steps, None)
-    ep = log.epochs(max_steps=max_steps, min_range=min_range, max_range=max_range)
+    ep = log.epochs(max_steps=max_steps, min_range=min_range, max_range=max_range, max_dt=max_dt)
     meas = ep.measurements
+    id_table = None
+    if association == "known":  # slot = id: ids with holes are mapped to dense slots
+        slots, id_table = F.compact_ids(meas.ids)
+        if id_table is not None:
+            meas = eqx.tree_at(lambda m: m.ids, meas, jnp.asarray(slots))
+            ep = dataclasses.replace(ep, measurements=meas)
     if capacity is None:
         if association == "known":
             need = int(max(int(np.max(np.asarray(meas.ids))) + 1, 1))  # slot = id
@@ -271,6 +285,8 @@ def _setup(
     pose0 = jnp.asarray(cfg.initial_pose, dtype)
     cov0 = jnp.asarray(cfg.initial_cov, dtype)
     settings = {"capacity": capacity, "gate_accept": ga, "gate_new": gn, "max_steps": max_steps}
+    if id_table is not None:
+        settings["id_table"] = id_table
     return log, filt, params, ep, key, pose0, cov0, settings
 
 
@@ -391,6 +407,7 @@ def replay_job(
     max_steps: int | None = None,
     min_range: float | None = None,
     max_range: float | None = None,
+    max_dt: float | None = None,
     num_particles: int = 100,
     seed: int = 0,
     plots: bool = True,
@@ -426,6 +443,7 @@ def replay_job(
         max_steps=max_steps,
         min_range=min_range,
         max_range=max_range,
+        max_dt=max_dt,
         num_particles=num_particles,
         seed=seed,
         blocks=blocks,

@@ -1,6 +1,7 @@
 """The command line as a user runs it: outputs exist, are complete and agree with the API."""
 
 import json
+import re
 
 import jax.random as jr
 import numpy as np
@@ -92,20 +93,20 @@ def test_simulate_then_filter_roundtrip(tmp_path):
     np.testing.assert_allclose(e["map_mean"], tr.final_state.mean[3:].reshape(-1, 2), atol=1e-12)
 
 
-def test_filter_reports_bad_data_with_its_location(tmp_path):
+def test_filter_reports_bad_data_with_its_location(tmp_path, capsys):
     sim = tmp_path / "sim.npz"
     main(["simulate", "--out", str(sim)])
     d = dict(np.load(sim))
     d["controls"][7, 1, 0] = np.nan
     bad = tmp_path / "bad.npz"
     np.savez(bad, **d)
-    with pytest.raises(SystemExit, match="`controls` has NaN/inf at epoch 7"):
-        main(["filter", "--data", str(bad), "--out", str(tmp_path / "e.npz")])
+    assert main(["filter", "--data", str(bad), "--out", str(tmp_path / "e.npz")]) == 2
+    assert re.search("`controls` has NaN/inf at epoch 7", capsys.readouterr().err)
     d = dict(np.load(sim))
     del d["z"]
     np.savez(bad, **d)
-    with pytest.raises(SystemExit, match="missing array `z`"):
-        main(["filter", "--data", str(bad)])
+    assert main(["filter", "--data", str(bad)]) == 2
+    assert re.search("missing array `z`", capsys.readouterr().err)
 
 
 def test_unknown_option_is_a_usage_error(capsys):
@@ -206,9 +207,9 @@ def test_tune_iterations_flag_and_its_old_name():
     assert p.parse_args(["replay", "LOG", "--max-steps", "12"]).max_steps == 12
 
 
-def test_variant_options_are_checked():
-    with pytest.raises(SystemExit, match="--iterations goes with --filter iekf"):
-        main(["montecarlo", "--filter", "ekf", "--iterations", "3", "--runs", "1"])
+def test_variant_options_are_checked(capsys):
+    assert main(["montecarlo", "--filter", "ekf", "--iterations", "3", "--runs", "1"]) == 2
+    assert re.search("--iterations goes with --filter iekf", capsys.readouterr().err)
 
 
 @pytest.mark.parametrize("blocks", [["0"], pytest.param(["0", "1"], marks=pytest.mark.slow)])

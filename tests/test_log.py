@@ -4,6 +4,7 @@ control noise, every malformed input, and replay equal to the in-memory simulato
 import json
 import math
 import os
+import re
 
 import jax
 import jax.numpy as jnp
@@ -489,7 +490,7 @@ def test_replay_of_the_first_seconds_is_the_prefix_of_the_whole_replay(sim_run, 
 
 
 @pytest.mark.slow  # 35 s: the default tier keeps the tune-on-a-log check above
-def test_tune_on_a_log_can_hold_a_group_of_sigmas(sim_run, tmp_path):
+def test_tune_on_a_log_can_hold_a_group_of_sigmas(sim_run, tmp_path, capsys):
     """`jaxslam tune LOG --fit-noise control`: only the control sigmas move; the observation
     sigmas are written back as given. `--log-config` starts from another log.json."""
     _, _, d = sim_run
@@ -505,5 +506,5 @@ def test_tune_on_a_log_can_hold_a_group_of_sigmas(sim_run, tmp_path):
     np.testing.assert_allclose(fitted.obs_std, half_obs, rtol=1e-12)
     assert not np.allclose(fitted.control_std, cfg.control_std, rtol=1e-6)
     assert json.loads((out / "tune.json").read_text())["fit_noise"] == "control"
-    with pytest.raises(SystemExit, match="need a LOG"):
-        main(["tune", "--fit-noise", "control"])
+    assert main(["tune", "--fit-noise", "control"]) == 2
+    assert re.search("need a LOG", capsys.readouterr().err)

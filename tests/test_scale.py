@@ -350,3 +350,55 @@ def test_default_chunks_keep_cpu_filter_states_in_cache(webmap):
     fs = js.FastSLAM.from_scenario(webmap, num_particles=1000)
     assert default_chunk_size(fs, webmap.noise(), webmap) == 32
     assert default_chunk_size(fs, webmap.noise(), webmap, budget=2**26) < 32
+
+
+def test_results_do_not_depend_on_the_chunking(tmp_path):
+    """Every run is the same in any chunking: its counts (decisions, landmarks, failures)
+    exactly, its statistics (ATE, RPE, NIS sums: reductions XLA vectorises with the chunk) and
+    the averages over runs (summed chunk by chunk) to rounding, 1e-12 relative (the stated
+    tolerance)."""
+    _, scn = small_config(tmp_path)
+    f = js.EKFSLAM.from_scenario(scn, association="known")
+    a = js.montecarlo(f, scn.noise(), scn, runs=12, key=jr.key(0), chunk_size=12)
+    b = js.montecarlo(f, scn.noise(), scn, runs=12, key=jr.key(0), chunk_size=5)
+    for k, v in a.per_run.items():
+        if np.issubdtype(v.dtype, np.floating):
+            np.testing.assert_allclose(b.per_run[k], v, rtol=1e-12, atol=0, err_msg=k)
+        else:
+            np.testing.assert_array_equal(b.per_run[k], v, err_msg=k)
+    np.testing.assert_allclose(b.anees_pose, a.anees_pose, rtol=1e-12)
+    np.testing.assert_allclose(b.rmse_position, a.rmse_position, rtol=1e-12)
+
+
+def test_a_checkpoint_folder_is_never_silently_overwritten(tmp_path):
+    _, scn = small_config(tmp_path)
+    f = js.EKFSLAM.from_scenario(scn, association="known")
+    ck = tmp_path / "chunks"
+    kw = dict(runs=6, chunk_size=2, checkpoint_dir=ck)
+    ref = js.montecarlo(f, scn.noise(), scn, key=jr.key(0), **kw)
+    # a finished run of the same study is simply computed again
+    again = js.montecarlo(f, scn.noise(), scn, key=jr.key(0), **kw)
+    assert again.computed_runs == 6
+    # an unfinished one is refused: resume it, or overwrite it
+    (ck / "chunk-00000002-00000004.npz").unlink()
+    with pytest.raises(
+        ValueError, match=r"unfinished run of this study \(2 of 3 chunks\).*--resume"
+    ):
+        js.montecarlo(f, scn.noise(), scn, key=jr.key(0), **kw)
+    # a zero-length or truncated chunk counts as unfinished and is computed again
+    (ck / "chunk-00000000-00000002.npz").write_bytes(b"")
+    data = (ck / "chunk-00000004-00000006.npz").read_bytes()
+    (ck / "chunk-00000004-00000006.npz").write_bytes(data[: len(data) // 2])
+    with pytest.warns(UserWarning, match="cannot be read.*computing it again"):
+        res = js.montecarlo(f, scn.noise(), scn, key=jr.key(0), resume=True, **kw)
+    assert res.computed_runs == 6
+    np.testing.assert_array_equal(res.anees_pose, ref.anees_pose)
+    # another study's chunks are refused without --overwrite, and replaced with it
+    with pytest.raises(ValueError, match="different study.*--overwrite"):
+        js.montecarlo(f, scn.noise(), scn, key=jr.key(1), **kw)
+    res = js.montecarlo(f, scn.noise(), scn, key=jr.key(1), overwrite=True, **kw)
+    assert res.computed_runs == 6 and not np.array_equal(res.anees_pose, ref.anees_pose)
+    # a truncated study record is named
+    (ck / "study.json").write_text('{"fingerprint": "ab')
+    with pytest.raises(ValueError, match=r"study.json: not a readable study record"):
+        js.montecarlo(f, scn.noise(), scn, key=jr.key(1), resume=True, **kw)

@@ -1,12 +1,15 @@
-"""Readers for the plain-text formats users bring, with file-and-line error messages."""
+"""Readers for the plain-text tables users bring, with file-and-line error messages."""
 
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 
 import numpy as np
+
+from .._text import INT_ID_MAX, parse_float, parse_int, read_text
 
 
 def read_xy_csv(path: str | os.PathLike, columns: tuple[str, ...] = ("x", "y")) -> np.ndarray:
@@ -15,45 +18,96 @@ def read_xy_csv(path: str | os.PathLike, columns: tuple[str, ...] = ("x", "y")) 
     Every malformed row is reported with the file and line number: a missing or extra field, a
     non-numeric or non-finite value.
     """
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such file")
-    rows = []
-    with open(path, newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
-        header = None
-        for line_no, row in enumerate(reader, start=1):
-            if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
-                continue
-            if header is None:
-                header = [c.strip().lower() for c in row]
-                missing = [c for c in columns if c not in header]
-                if missing:
-                    raise ValueError(
-                        f"{path}:{line_no}: header must name the columns {list(columns)}, "
-                        f"got {row} (missing {missing})"
-                    )
-                idx = [header.index(c) for c in columns]
-                continue
-            if len(row) != len(header):
+    tab, _ = _read_table(os.fspath(path), tuple(columns))
+    return np.stack([tab[c] for c in columns], axis=1)
+
+
+def _rows(path: str, text: str):
+    """``(line number, fields)`` of each CSV row of `text` (a malformed row, e.g. one with a
+    NUL byte, raises `ValueError` with its line)."""
+    reader = csv.reader(io.StringIO(text, newline=""))
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as e:
+            raise ValueError(f"{path}:{reader.line_num}: malformed CSV row: {e}") from None
+        yield reader.line_num, row
+
+
+def _read_table(
+    path: str,
+    required: tuple[str, ...],
+    optional: tuple[str, ...] = (),
+    *,
+    integer: tuple[str, ...] = (),
+    may_be_empty: tuple[str, ...] = (),
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Read a headed CSV: the named columns as float arrays (integer columns as int64, ``-1``
+    where empty; columns in `may_be_empty` NaN where empty) and the line number of each row."""
+    text = read_text(path)
+    wanted = required + tuple(c for c in optional if c not in required)
+    cols: dict[str, list] = {c: [] for c in wanted}
+    lines: list[int] = []
+    header = None
+    idx: dict[str, int] = {}
+    for line_no, row in _rows(path, text):
+        if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
+            continue
+        if header is None:
+            header = [c.strip().lower() for c in row]
+            missing = [c for c in required if c not in header]
+            if missing:
                 raise ValueError(
-                    f"{path}:{line_no}: expected {len(header)} fields ({','.join(header)}), "
-                    f"got {len(row)}: {','.join(row)!r}"
+                    f"{path}:{line_no}: header must name the columns {list(required)}"
+                    f"{' (optionally ' + ', '.join(optional) + ')' if optional else ''}, "
+                    f"got {row} (missing {missing})"
                 )
-            vals = []
-            for c, i in zip(columns, idx):
-                try:
-                    v = float(row[i])
-                except ValueError:
+            dup = sorted({c for c in header if header.count(c) > 1})
+            if dup:
+                raise ValueError(f"{path}:{line_no}: duplicate column(s) {dup} in the header")
+            idx = {c: header.index(c) for c in wanted if c in header}
+            continue
+        if len(row) != len(header):
+            raise ValueError(
+                f"{path}:{line_no}: expected {len(header)} fields ({','.join(header)}), "
+                f"got {len(row)}: {','.join(row)!r}"
+            )
+        for c, i in idx.items():
+            s = row[i].strip()
+            if c in integer:
+                if s == "":
+                    cols[c].append(-1)
+                    continue
+                v = parse_int(s)
+                if v is None:
                     raise ValueError(
-                        f"{path}:{line_no}: column `{c}` is not a number: {row[i]!r}"
-                    ) from None
-                if not math.isfinite(v):
-                    raise ValueError(f"{path}:{line_no}: column `{c}` is not finite: {row[i]!r}")
-                vals.append(v)
-            rows.append(vals)
+                        f"{path}:{line_no}: column `{c}` is not an integer: {row[i]!r}"
+                    )
+                if abs(v) > INT_ID_MAX:
+                    raise ValueError(
+                        f"{path}:{line_no}: column `{c}`: {s} is out of range (at most "
+                        f"{INT_ID_MAX})"
+                    )
+                cols[c].append(v)
+                continue
+            if s == "" and c in may_be_empty:
+                cols[c].append(math.nan)
+                continue
+            v = parse_float(s)
+            if v is None:
+                raise ValueError(f"{path}:{line_no}: column `{c}` is not a number: {row[i]!r}")
+            if not math.isfinite(v):
+                raise ValueError(f"{path}:{line_no}: column `{c}` is not finite: {row[i]!r}")
+            cols[c].append(v)
+        lines.append(line_no)
     if header is None:
-        raise ValueError(f"{path}: empty file (expected a header line {','.join(columns)})")
-    if not rows:
+        raise ValueError(f"{path}: empty file (expected a header line {','.join(required)})")
+    if not lines:
         raise ValueError(f"{path}: no data rows")
-    return np.asarray(rows, dtype=float)
+    out = {}
+    for c in wanted:
+        if c in idx:
+            out[c] = np.asarray(cols[c], dtype=np.int64 if c in integer else float)
+    return out, np.asarray(lines)

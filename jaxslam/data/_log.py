@@ -21,17 +21,17 @@ are skipped. Every problem is reported with the file and the line.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import math
 import os
+import sys
 from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
 
 from .._io import atomic_path, write_json
+from .._text import read_json
 from ..models import (
     AbstractMotionModel,
     AcfrUte,
@@ -42,6 +42,7 @@ from ..models import (
     WhiteControlNoise,
 )
 from ..sim import Measurements
+from ._csv import _read_table
 
 LOG_FORMAT = "jaxslam-log"
 LOG_VERSION = 1
@@ -55,7 +56,15 @@ MOTION_MODELS: dict[str, tuple[tuple[str, ...], dict[str, float | None]]] = {
 _POSITIVE_PARAMS = {"wheelbase", "L"}
 _TOP_KEYS = {"format", "version", "motion", "sensor", "noise", "initial_pose", "filter", "meta"}
 _SENSOR_KEYS = {"model", "max_range", "min_range", "half_fov", "field_of_view", "bearing_offset"}
-_FILTER_KEYS = {"capacity", "gate_accept", "gate_new", "max_steps", "min_range", "max_range"}
+_FILTER_KEYS = {
+    "capacity",
+    "gate_accept",
+    "gate_new",
+    "max_steps",
+    "min_range",
+    "max_range",
+    "max_dt",
+}
 
 
 # -- configuration ---------------------------------------------------------------------------
@@ -92,9 +101,9 @@ class LogConfig:
     - `initial_pose` (optional): the pose at time ``t`` (default: the first control or scan
       time) with its standard deviations (default 0: the map frame is the start pose).
     - `filter` (optional): replay defaults recommended for this log: ``capacity``,
-      ``gate_accept``, ``gate_new``, ``max_steps`` (`log_epochs`) and ``min_range`` /
-      ``max_range``: use only the observations in that range (e.g. to leave out far, noisy
-      detections).
+      ``gate_accept``, ``gate_new``, ``max_steps`` and ``max_dt`` (`log_epochs`) and
+      ``min_range`` / ``max_range``: use only the observations in that range (e.g. to leave
+      out far, noisy detections).
     """
 
     motion: str
@@ -200,16 +209,26 @@ def _config_from_dict(d: Any, where: str) -> LogConfig | None:
     def err(key, msg):
         raise ValueError(f"{where}: {key}: {msg}")
 
-    def num(sec, key, value, *, positive=False, nonneg=False, allow_inf=False):
+    def num(sec, key, value, *, positive=False, nonneg=False, allow_inf=False, sigma=False):
         if isinstance(value, bool) or not isinstance(value, int | float):
             err(f"{sec}.{key}", f"must be a number, got {value!r}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an integer beyond float's range
+            err(f"{sec}.{key}", f"must be finite, got {value!r}")
         if math.isnan(v) or (math.isinf(v) and not allow_inf):
             err(f"{sec}.{key}", f"must be finite, got {value!r}")
         if positive and not v > 0:
             err(f"{sec}.{key}", f"must be > 0, got {value!r}")
         if nonneg and not v >= 0:
             err(f"{sec}.{key}", f"must be >= 0, got {value!r}")
+        if sigma and not (sys.float_info.min <= v * v < math.inf):
+            err(
+                f"{sec}.{key}",
+                f"a standard deviation whose variance {v * v!r} is not a positive normal "
+                f"number (it must lie in [{math.sqrt(sys.float_info.min):.3g}, "
+                f"{math.sqrt(sys.float_info.max):.3g}]), got {value!r}",
+            )
         return v
 
     def section(key, required=True):
@@ -290,13 +309,13 @@ def _config_from_dict(d: Any, where: str) -> LogConfig | None:
             "noise.control",
             f"must have exactly the keys {list(cols)} of {name!r}, got {sorted(ctrl)}",
         )
-    control_std = tuple(num("noise.control", c, ctrl[c], positive=True) for c in cols)
+    control_std = tuple(num("noise.control", c, ctrl[c], positive=True, sigma=True) for c in cols)
     obs = n.get("observation")
     if not isinstance(obs, dict) or set(obs) != {"range", "bearing"}:
         err("noise.observation", f"must be an object with keys range, bearing, got {obs!r}")
     obs_std = (
-        num("noise.observation", "range", obs["range"], positive=True),
-        num("noise.observation", "bearing", obs["bearing"], positive=True),
+        num("noise.observation", "range", obs["range"], positive=True, sigma=True),
+        num("noise.observation", "bearing", obs["bearing"], positive=True, sigma=True),
     )
 
     ip = section("initial_pose", required=False)
@@ -321,6 +340,8 @@ def _config_from_dict(d: Any, where: str) -> LogConfig | None:
     for k in ("capacity", "max_steps"):
         if k in f and (isinstance(f[k], bool) or not isinstance(f[k], int) or f[k] < 1):
             err(f"filter.{k}", f"must be a positive integer, got {f[k]!r}")
+    if "max_dt" in f:
+        num("filter", "max_dt", f["max_dt"], positive=True)
     fmin = num("filter", "min_range", f.get("min_range", 0.0), nonneg=True)
     fmax = num("filter", "max_range", f.get("max_range", math.inf), positive=True, allow_inf=True)
     if fmin >= fmax:
@@ -358,96 +379,11 @@ def read_log_config(path: str | os.PathLike) -> LogConfig:
     path = os.fspath(path)
     if os.path.isdir(path):
         path = os.path.join(path, "log.json")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such file")
-    with open(path, encoding="utf-8") as fh:
-        text = fh.read()
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}:{e.lineno}:{e.colno}: invalid JSON: {e.msg}") from None
+    obj = read_json(path, "log.json")
     return _config_from_dict(obj, path)
 
 
 # -- CSV tables --------------------------------------------------------------------------------
-
-
-def _read_table(
-    path: str,
-    required: tuple[str, ...],
-    optional: tuple[str, ...] = (),
-    *,
-    integer: tuple[str, ...] = (),
-    may_be_empty: tuple[str, ...] = (),
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Read a headed CSV: the named columns as float arrays (integer columns as int64, ``-1``
-    where empty; columns in `may_be_empty` NaN where empty) and the line number of each row."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such file")
-    wanted = required + tuple(c for c in optional if c not in required)
-    cols: dict[str, list] = {c: [] for c in wanted}
-    lines: list[int] = []
-    header = None
-    idx: dict[str, int] = {}
-    with open(path, newline="", encoding="utf-8") as fh:
-        for line_no, row in enumerate(csv.reader(fh), start=1):
-            if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
-                continue
-            if header is None:
-                header = [c.strip().lower() for c in row]
-                missing = [c for c in required if c not in header]
-                if missing:
-                    raise ValueError(
-                        f"{path}:{line_no}: header must name the columns {list(required)}"
-                        f"{' (optionally ' + ', '.join(optional) + ')' if optional else ''}, "
-                        f"got {row} (missing {missing})"
-                    )
-                dup = sorted({c for c in header if header.count(c) > 1})
-                if dup:
-                    raise ValueError(f"{path}:{line_no}: duplicate column(s) {dup} in the header")
-                idx = {c: header.index(c) for c in wanted if c in header}
-                continue
-            if len(row) != len(header):
-                raise ValueError(
-                    f"{path}:{line_no}: expected {len(header)} fields ({','.join(header)}), "
-                    f"got {len(row)}: {','.join(row)!r}"
-                )
-            for c, i in idx.items():
-                s = row[i].strip()
-                if c in integer:
-                    if s == "":
-                        cols[c].append(-1)
-                        continue
-                    try:
-                        v = int(s)
-                    except ValueError:
-                        raise ValueError(
-                            f"{path}:{line_no}: column `{c}` is not an integer: {row[i]!r}"
-                        ) from None
-                    cols[c].append(v)
-                    continue
-                if s == "" and c in may_be_empty:
-                    cols[c].append(math.nan)
-                    continue
-                try:
-                    v = float(s)
-                except ValueError:
-                    raise ValueError(
-                        f"{path}:{line_no}: column `{c}` is not a number: {row[i]!r}"
-                    ) from None
-                if not math.isfinite(v):
-                    raise ValueError(f"{path}:{line_no}: column `{c}` is not finite: {row[i]!r}")
-                cols[c].append(v)
-            lines.append(line_no)
-    if header is None:
-        raise ValueError(f"{path}: empty file (expected a header line {','.join(required)})")
-    if not lines:
-        raise ValueError(f"{path}: no data rows")
-    out = {}
-    for c in wanted:
-        if c in idx:
-            out[c] = np.asarray(cols[c], dtype=np.int64 if c in integer else float)
-    return out, np.asarray(lines)
 
 
 def _check_times(path: str, t: np.ndarray, lines: np.ndarray, strict: bool) -> None:
@@ -666,7 +602,7 @@ def read_log(folder: str | os.PathLike) -> Log:
 
     gt_t = gt = None
     p = os.path.join(folder, "groundtruth.csv")
-    if os.path.exists(p):
+    if os.path.lexists(p):  # a broken link or a loop is an error, not a missing file
         tab, lines = _read_table(p, ("t", "x", "y"), ("heading",))
         _check_times(p, tab["t"], lines, strict=True)
         gt_t = tab["t"]
@@ -674,7 +610,7 @@ def read_log(folder: str | os.PathLike) -> Log:
 
     lm = lm_ids = None
     p = os.path.join(folder, "landmarks.csv")
-    if os.path.exists(p):
+    if os.path.lexists(p):
         tab, lines = _read_table(p, ("x", "y"), ("id",), integer=("id",))
         lm = np.stack([tab["x"], tab["y"]], axis=1)
         if "id" in tab:
@@ -820,12 +756,18 @@ def _start_time(log: Log) -> float:
     return first
 
 
+MAX_DT = 60.0
+"""The longest control step (s) `log_epochs` accepts by default: a longer one is a gap in the
+log (a lost stream, a wrong time unit) that a filter would bridge with one huge prediction."""
+
+
 def log_epochs(
     log: Log,
     *,
     max_steps: int | None = None,
     min_range: float | None = None,
     max_range: float | None = None,
+    max_dt: float | None = None,
     time_tol: float = 1e-9,
 ) -> LogEpochs:
     """Merge a log's streams by time into padded `Measurements`.
@@ -843,10 +785,25 @@ def log_epochs(
     observations with ``min_range <= range <= max_range`` are used (default: the log's
     ``filter`` section, else all; the others are counted in `LogEpochs.dropped_obs`). ``ids``
     are the known ids (``-1`` where unknown) and ``heading`` is 0 (no heading sensor).
+
+    A control step longer than `max_dt` seconds (default: the log's ``filter.max_dt``, else
+    `MAX_DT`, 60 s) is refused, naming the interval: it is a gap in the log, not a step.
     """
     cfg = log.config
-    if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
+    if max_steps is not None and (
+        isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1
+    ):
         raise ValueError(f"log_epochs: max_steps must be a positive integer, got {max_steps!r}")
+    lo = float(cfg.filter.get("min_range", 0.0) if min_range is None else min_range)
+    hi = float(cfg.filter.get("max_range", math.inf) if max_range is None else max_range)
+    if not (lo >= 0 and hi > 0 and lo < hi) or math.isnan(lo) or math.isnan(hi):
+        raise ValueError(
+            f"log_epochs: the range limits must satisfy 0 <= min_range < max_range, got "
+            f"min_range={lo!r}, max_range={hi!r} (every observation would be dropped)"
+        )
+    max_dt = float(cfg.filter.get("max_dt", MAX_DT) if max_dt is None else max_dt)
+    if not max_dt > 0:
+        raise ValueError(f"log_epochs: max_dt must be > 0 seconds, got {max_dt!r}")
     ct = np.asarray(log.control_t, dtype=float)
     cu = np.asarray(log.controls, dtype=float)
     obs_t = np.asarray(log.obs_t, dtype=float)
@@ -866,6 +823,14 @@ def log_epochs(
     dt = ends - starts
     keep = (ci >= 0) & (dt > time_tol)
     starts, ends, dt, ci = starts[keep], ends[keep], dt[keep], ci[keep]
+    if np.any(dt > max_dt):
+        i = int(np.argmax(dt > max_dt))
+        raise ValueError(
+            f"{_where(log, 'controls.csv')}: a control step of {dt[i]!r} s, from t={starts[i]!r} "
+            f"to t={ends[i]!r}, is longer than max_dt = {max_dt!r} s (a gap in the log: the "
+            "filter would predict over it in one step); raise filter.max_dt in log.json "
+            "(replay --max-dt) if it is real"
+        )
     scan_of = np.searchsorted(scans, ends, side="left")  # the first scan at or after the end
     counts = np.bincount(scan_of, minlength=K0)
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -907,8 +872,6 @@ def log_epochs(
     bearing = np.where(real, z[:, 1] - cfg.bearing_offset, 0.0)
     out = (bearing < -np.pi) | (bearing >= np.pi)  # wrap, leaving in-range values untouched
     bearing = np.where(out, (bearing + np.pi) % (2 * np.pi) - np.pi, bearing)
-    lo = float(cfg.filter.get("min_range", 0.0) if min_range is None else min_range)
-    hi = float(cfg.filter.get("max_range", math.inf) if max_range is None else max_range)
     ok = real & (z[:, 0] >= lo) & (z[:, 0] <= hi)
     dropped = int(np.sum(real & ~ok))
     scan_idx = np.searchsorted(scans, obs_t[ok])

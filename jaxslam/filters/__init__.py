@@ -6,6 +6,7 @@ from ._association import (
     DROPPED as DROPPED,
     INVALID as INVALID,
     NEW as NEW,
+    compact_ids as compact_ids,
     expected_association as expected_association,
     individual_compatibility as individual_compatibility,
     nearest_neighbour as nearest_neighbour,

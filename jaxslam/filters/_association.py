@@ -72,3 +72,24 @@ def expected_association(
     slot = jnp.argmax(match, axis=1).astype(jnp.int32)
     out = jnp.where(jnp.any(match, axis=1), slot, NEW)
     return jnp.where(valid & (ids >= 0), out, INVALID).astype(jnp.int32)
+
+
+def compact_ids(ids) -> tuple:
+    """Known association takes slot = id. Ids with holes (a log numbering its beacons 100,
+    200, ... or 10**6) would need a slot for every number below the largest; this maps them to
+    the slots ``0 .. U-1`` of the ``U`` distinct ids, in order.
+
+    **Arguments:** `ids`: the observations' ids (any shape; ``-1``: unknown).
+
+    **Returns:** ``(slots, table)``: `slots` like `ids` with each id replaced by its slot, and
+    `table` ``(U,)`` the id of each slot (``table[slot]``); ``table is None`` (and `slots` is
+    `ids`) where the ids are already ``0 .. U-1``.
+    """
+    import numpy as np
+
+    a = np.asarray(ids)
+    used = np.unique(a[a >= 0])
+    if used.size == 0 or used[-1] == used.size - 1:
+        return ids, None
+    slots = np.where(a >= 0, np.searchsorted(used, a), -1).astype(a.dtype)
+    return slots, used

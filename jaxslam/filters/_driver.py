@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import functools
+import math
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -82,6 +84,40 @@ def check_measurements(filt: AbstractFilter, data: Measurements) -> None:
     filt.check_data(data)
 
 
+def memory_limit() -> int | None:
+    """The bytes a filter's state may take on the default device: the memory a GPU reports
+    (``bytes_limit``), on a CPU the machine's physical memory; None where unknown."""
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # a backend without memory statistics
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # not a POSIX system
+        return None
+
+
+def check_memory(filt: AbstractFilter, state_shape: PyTree) -> None:
+    """Refuse a filter whose state alone (`state_shape`, from ``jax.eval_shape`` of its
+    ``init``) would not fit in memory, before XLA tries to allocate it (e.g. a landmark capacity
+    of 10**9 makes an EKF covariance of 3.2e19 bytes)."""
+    need = sum(
+        math.prod(int(d) for d in leaf.shape) * np.dtype(leaf.dtype).itemsize
+        for leaf in jax.tree.leaves(state_shape)
+    )
+    limit = memory_limit()
+    if limit is not None and need > limit:
+        cap = getattr(filt, "capacity", None)
+        raise ValueError(
+            f"run_filter: {type(filt).__name__}"
+            + (f" with capacity {cap}" if cap is not None else "")
+            + f" needs {need / 2**30:.3g} GiB for its state alone, more than the "
+            f"{limit / 2**30:.3g} GiB of memory here: lower the landmark capacity"
+        )
+
+
 def run_filter(
     filt: AbstractFilter,
     params: NoiseParams,
@@ -142,6 +178,7 @@ def run_filter(
     else:
         k0, kr = jr.split(key)
         keys = jr.split(kr, (K, 2))
+    check_memory(filt, jax.eval_shape(lambda: filt.init(params, pose0, cov0, key=k0)))
     state0 = filt.init(params, pose0, cov0, key=k0)
 
     blocks = filt.leading_blocks()

@@ -35,6 +35,14 @@ class NoiseParams(eqx.Module):
                     f"NoiseParams.from_std: every `{name}` standard deviation must be finite and "
                     f"> 0 (a covariance must be positive definite), got {a.tolist()}"
                 )
+            var = a * a
+            tiny, huge = np.finfo(float).tiny, np.finfo(float).max
+            if not np.all((var >= tiny) & (var < huge)):
+                raise ValueError(
+                    f"NoiseParams.from_std: every `{name}` standard deviation's variance must be "
+                    f"a positive normal number (std in [{np.sqrt(tiny):.3g}, {np.sqrt(huge):.3g}]),"
+                    f" got {a.tolist()} (variances {var.tolist()})"
+                )
         return cls(
             jnp.log(jnp.asarray(control, dtype=float)), jnp.log(jnp.asarray(obs, dtype=float))
         )

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from typing import Any
@@ -14,6 +13,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._misc import wrap_angle
+from .._text import read_json
 from ..models import Bicycle, NoiseParams, RangeBearing
 
 # Every tunable parameter of the reference simulator (SLAM_REFERENCE §4) with its default.
@@ -170,12 +170,7 @@ class Scenario(eqx.Module):
 
 def read_json_object(path: str | os.PathLike) -> dict[str, Any]:
     """Read a JSON object, reporting file, line and column of a syntax error."""
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{os.fspath(path)}:{e.lineno}:{e.colno}: invalid JSON: {e.msg}") from None
+    obj = read_json(path)
     if not isinstance(obj, dict):
         raise ValueError(f"{os.fspath(path)}: expected a JSON object at the top level")
     return obj
