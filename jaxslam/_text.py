@@ -15,8 +15,8 @@ from typing import Any
 
 # A decimal number as CSV files and spreadsheets write it: no underscores, no hexadecimal,
 # no Python-only spellings (float() accepts "1_0", "infinity", " nan ").
-_FLOAT = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
-_INT = re.compile(r"[+-]?\d+")
+_FLOAT = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?")
+_INT = re.compile(r"[+-]?[0-9]+")  # ASCII digits only (int() also takes "１２")
 _NON_FINITE = re.compile(r"[+-]?(nan|inf|infinity)", re.IGNORECASE)
 
 INT_ID_MAX = 2**31 - 1

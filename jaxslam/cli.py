@@ -512,11 +512,20 @@ def load_measurements_npz(path: str):
         raise FileNotFoundError(f"{path}: no such file")
     if os.path.isdir(path):
         raise ValueError(f"{path}: is a directory, not an .npz file")
+    f = {}
     try:
-        with open(path, "rb") as fh, np.load(fh) as z:  # closed even if np.load fails
-            f = {k: z[k] for k in z.files}
+        with open(path, "rb") as fh:  # closed even if np.load fails
+            z = np.load(fh)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single array (.npy), not an .npz archive of named arrays")
+            with z:
+                for k in z.files:
+                    try:
+                        f[k] = z[k]
+                    except Exception as e:  # noqa: BLE001 - e.g. an object array
+                        raise ValueError(f"array `{k}` cannot be read: {e}") from None
     except Exception as e:  # noqa: BLE001 - a zero-length, truncated or foreign file
-        raise ValueError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from None
+        raise ValueError(f"{path}: not a readable .npz file ({e})") from None
     for k in ("controls", "z", "valid", "dt"):
         if k not in f:
             raise ValueError(f"{path}: missing array `{k}`")
@@ -529,7 +538,7 @@ def load_measurements_npz(path: str):
 
     controls, z, dt = floats("controls"), floats("z"), floats("dt")
     valid = f["valid"]
-    if controls.ndim != 3:
+    if controls.ndim != 3 or controls.shape[2] != 2:
         raise ValueError(f"{path}: `controls` must be (K, S, 2), got {controls.shape}")
     K, S = controls.shape[:2]
     if z.ndim != 3 or z.shape[2] != 2 or z.shape[0] != K:

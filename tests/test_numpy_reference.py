@@ -258,13 +258,22 @@ def test_augment_linear_case_monte_carlo():
     z = np.array([8.0, -0.3])
     _, P1 = ref.ekf_augment(x, P, z, Rl)
     n_s = 200_000
-    xs = x + rng.standard_normal((n_s, 5)) @ ref._psd_sqrt(P).T
-    zs = z + rng.standard_normal((n_s, 2)) @ ref._psd_sqrt(Rl).T
+    # Sample the non-singular block only (the heading and the bearing are exact): a square
+    # root of the singular P would leak LAPACK's last bits (~1e-9) into the zero directions.
+    xs = np.tile(x, (n_s, 1))
+    xs[:, idx] += rng.standard_normal((n_s, 4)) @ np.linalg.cholesky(P[np.ix_(idx, idx)]).T
+    zs = np.tile(z, (n_s, 1))
+    zs[:, 0] += np.sqrt(Rl[0, 0]) * rng.standard_normal(n_s)
     ms = ref.inverse_range_bearing(xs[:, :3], zs)
     samples = np.concatenate([xs, ms], axis=1)
     emp = np.cov(samples.T)
-    scale = np.sqrt(np.outer(np.diag(P1), np.diag(P1))) + 1e-12
-    assert np.max(np.abs(emp - P1) / scale) < 0.02
+    sd = np.sqrt(np.diag(P1))
+    zero = sd == 0  # the heading: exactly zero in the linearised covariance and the samples
+    assert zero.tolist() == [False, False, True, False, False, False, False]
+    assert np.all(P1[zero] == 0) and np.all(P1[:, zero] == 0)
+    assert np.abs(emp[zero]).max() < 1e-12 and np.abs(emp[:, zero]).max() < 1e-12  # round-off
+    nz = np.outer(~zero, ~zero)
+    assert np.max(np.abs(emp - P1)[nz] / np.outer(sd, sd)[nz]) < 0.02
 
 
 # ---------------------------------------------------------------------------------------------

@@ -27,13 +27,19 @@ def _rows(path: str, text: str):
     NUL byte, raises `ValueError` with its line)."""
     reader = csv.reader(io.StringIO(text, newline=""))
     while True:
+        start = reader.line_num + 1  # the line the record starts on
         try:
             row = next(reader)
         except StopIteration:
             return
         except csv.Error as e:
-            raise ValueError(f"{path}:{reader.line_num}: malformed CSV row: {e}") from None
-        yield reader.line_num, row
+            raise ValueError(f"{path}:{start}: malformed CSV row: {e}") from None
+        if reader.line_num > start and any("\n" in c or "\r" in c for c in row):
+            raise ValueError(
+                f"{path}:{start}: a quoted field runs over {reader.line_num - start + 1} lines "
+                "(an unterminated quote?)"
+            )
+        yield start, row
 
 
 def _read_table(
@@ -70,9 +76,10 @@ def _read_table(
             idx = {c: header.index(c) for c in wanted if c in header}
             continue
         if len(row) != len(header):
+            text = ",".join(row)
             raise ValueError(
                 f"{path}:{line_no}: expected {len(header)} fields ({','.join(header)}), "
-                f"got {len(row)}: {','.join(row)!r}"
+                f"got {len(row)}: {text[:80] + ('...' if len(text) > 80 else '')!r}"
             )
         for c, i in idx.items():
             s = row[i].strip()

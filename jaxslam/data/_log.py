@@ -203,6 +203,12 @@ def _json_float(v: float):
     return None if math.isinf(v) else float(v)
 
 
+MAX_CAPACITY = 100_000
+"""The most landmark slots a ``log.json`` may ask for (an EKF covariance of 80 GB)."""
+MAX_STEPS = 100_000
+"""The most control steps per epoch a ``log.json`` may ask for."""
+
+
 def _config_from_dict(d: Any, where: str) -> LogConfig | None:
     """Validate a ``log.json`` object (every error names `where` and the key path)."""
 
@@ -248,12 +254,14 @@ def _config_from_dict(d: Any, where: str) -> LogConfig | None:
         err(unknown[0], f"unknown key (known: {', '.join(sorted(_TOP_KEYS))})")
     if "format" in d and d["format"] != LOG_FORMAT:
         err("format", f"expected {LOG_FORMAT!r}, got {d['format']!r}")
-    if "version" in d and d["version"] != LOG_VERSION:
+    if "version" in d and (
+        type(d["version"]) is not type(LOG_VERSION) or d["version"] != LOG_VERSION
+    ):
         err("version", f"unsupported version {d['version']!r} (this reader: {LOG_VERSION})")
 
     m = section("motion")
     name = m.get("model")
-    if name not in MOTION_MODELS:
+    if not isinstance(name, str) or name not in MOTION_MODELS:
         err("motion.model", f"unknown motion model {name!r}; known: {', '.join(MOTION_MODELS)}")
     cols, spec = MOTION_MODELS[name]
     extra = sorted(set(m) - set(spec) - {"model"})
@@ -337,9 +345,14 @@ def _config_from_dict(d: Any, where: str) -> LogConfig | None:
     extra = sorted(set(f) - _FILTER_KEYS)
     if extra:
         err(f"filter.{extra[0]}", f"unknown key (known: {sorted(_FILTER_KEYS)})")
-    for k in ("capacity", "max_steps"):
+    for k, most in (("capacity", MAX_CAPACITY), ("max_steps", MAX_STEPS)):
         if k in f and (isinstance(f[k], bool) or not isinstance(f[k], int) or f[k] < 1):
             err(f"filter.{k}", f"must be a positive integer, got {f[k]!r}")
+        if k in f and f[k] > most:
+            err(
+                f"filter.{k}",
+                f"must be at most {most} (the filter's state grows with it), got {f[k]!r}",
+            )
     if "max_dt" in f:
         num("filter", "max_dt", f["max_dt"], positive=True)
     fmin = num("filter", "min_range", f.get("min_range", 0.0), nonneg=True)
@@ -637,6 +650,12 @@ def read_log(folder: str | os.PathLike) -> Log:
         landmark_ids=lm_ids,
         folder=folder,
     )
+    t0 = cfg.initial_time
+    if t0 is not None and obs_t[0] < t0:
+        raise ValueError(
+            f"{os.path.join(folder, 'observations.csv')}: the first scan (t={obs_t[0]!r}) is "
+            f"before initial_pose.t={t0!r} in log.json"
+        )
     if gt_t is not None:
         start, end = _start_time(log), float(obs_t[-1])
         if not np.any((gt_t >= start) & (gt_t <= end)):
@@ -645,12 +664,6 @@ def read_log(folder: str | os.PathLike) -> Log:
                 f"[{start!r}, {end!r}] s (the fixes span [{float(gt_t[0])!r}, "
                 f"{float(gt_t[-1])!r}] s): ground truth and log do not overlap"
             )
-    t0 = cfg.initial_time
-    if t0 is not None and obs_t[0] < t0:
-        raise ValueError(
-            f"{os.path.join(folder, 'observations.csv')}: the first scan (t={obs_t[0]!r}) is "
-            f"before initial_pose.t={t0!r} in log.json"
-        )
     return log
 
 
