@@ -147,11 +147,11 @@ def test_bad_blocks_are_rejected(webmap, course):
         js.run_filter(grow, webmap.noise(), course, checkpoint_every=10)
 
 
-def test_cli_blocks_option(tmp_path):
+def test_cli_blocks_option(tmp_path, capsys):
     from jaxslam.cli import main
 
-    with pytest.raises(SystemExit, match="--blocks is only implemented for the EKFs"):
-        main(["montecarlo", "--filter", "fastslam2", "--blocks", "2", "--runs", "1"])
+    assert main(["montecarlo", "--filter", "fastslam2", "--blocks", "2", "--runs", "1"]) == 2
+    assert "--blocks is only implemented for the EKFs" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse: not a number of blocks nor sizes
         main(["montecarlo", "--blocks", "x", "--runs", "1"])
 

@@ -7,6 +7,7 @@ import math
 import sys
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
@@ -201,23 +202,28 @@ def test_nees_against_ground_truth_and_degenerate_covariances():
 
 def test_step_estimates_are_the_ekfs_prediction():
     scn = js.scenarios.loop()
-    data = js.simulate(jr.key(0), scn).measurements
+    data = jax.tree.map(lambda a: a[:25], js.simulate(jr.key(0), scn).measurements)
     ekf = js.EKFSLAM.from_scenario(scn)
     noise = scn.noise()
-    tr = js.run_filter(ekf, noise, data)
-    P, C = js.filters.step_estimates(ekf.motion, noise, tr.pose, tr.pose_cov, data)
+    predict, update = eqx.filter_jit(ekf.predict), eqx.filter_jit(ekf.update)
     state = ekf.init(noise, jnp.zeros(3), jnp.zeros((3, 3)))
+    preds, posts = [], []
     for k in range(25):
         mk = jax.tree.map(lambda a: a[k], data)
-        pred = ekf.predict(state, noise, mk.controls, mk.dt)
-        np.testing.assert_allclose(P[k, -1], pred.mean[:3], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(C[k, -1], pred.cov[:3, :3], rtol=0, atol=1e-15)
-        state, _ = ekf.update(pred, noise, mk)
+        pred = predict(state, noise, mk.controls, mk.dt)
+        state, _ = update(pred, noise, mk)
+        preds.append((pred.mean[:3], pred.cov[:3, :3]))
+        posts.append((state.mean[:3], state.cov[:3, :3]))
+    pose, cov = (jnp.stack(a) for a in zip(*posts))
+    P, C = js.filters.step_estimates(ekf.motion, noise, pose, cov, data)
+    for k, (m, c) in enumerate(preds):  # the last step of an epoch is its prediction
+        np.testing.assert_allclose(P[k, -1], m, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(C[k, -1], c, rtol=0, atol=1e-15)
     # a step at a time: the first step of epoch 10 from the estimate after epoch 9
     u, dt = data.controls[10, 0], data.dt[10, 0]
-    Fx, Fu = ekf.motion.jacobians(tr.pose[9], u, dt)
-    np.testing.assert_allclose(P[10, 0], ekf.motion(tr.pose[9], u, dt), atol=1e-14)
-    want = Fx @ tr.pose_cov[9] @ Fx.T + Fu @ noise.Q @ Fu.T
+    Fx, Fu = ekf.motion.jacobians(pose[9], u, dt)
+    np.testing.assert_allclose(P[10, 0], ekf.motion(pose[9], u, dt), atol=1e-14)
+    want = Fx @ cov[9] @ Fx.T + Fu @ noise.Q @ Fu.T
     np.testing.assert_allclose(C[10, 0], want, rtol=1e-12, atol=1e-18)
 
 
