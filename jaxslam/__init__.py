@@ -7,6 +7,7 @@ The library never changes JAX's configuration: enable float64 yourself
 from . import (
     bench as bench,
     data as data,
+    evaluation as evaluation,
     filters as filters,
     io as io,
     metrics as metrics,

@@ -2,7 +2,6 @@
 against the same filter on the whole state: every output equal, under vmap too."""
 
 import jax
-import jax.extend
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
@@ -28,12 +27,23 @@ def assert_same(a, b, atol=1e-11):
             np.testing.assert_array_equal(x, y)
 
 
+def _sub_jaxprs(params):
+    """The jaxprs among an equation's parameters (``jax.extend.core.jaxprs_in_params`` of
+    newer jax, written out so that the test runs on the oldest supported one too)."""
+    for v in params.values():
+        for x in v if isinstance(v, tuple | list) else (v,):
+            if hasattr(x, "eqns"):  # a Jaxpr
+                yield x
+            elif hasattr(x, "jaxpr") and hasattr(x.jaxpr, "eqns"):  # a ClosedJaxpr
+                yield x.jaxpr
+
+
 def count(jaxpr, primitive="while"):
     """The number of `primitive` equations in a jaxpr and its sub-jaxprs."""
     n = 0
     for eqn in jaxpr.eqns:
         n += eqn.primitive.name == primitive
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+        for sub in _sub_jaxprs(eqn.params):
             n += count(sub, primitive)
     return n
 

@@ -1,6 +1,7 @@
 """The generic log format: round trips, merging streams into epochs, dt = 0 padding, white
 control noise, every malformed input, and replay equal to the in-memory simulator path."""
 
+import dataclasses
 import json
 import math
 import os
@@ -508,3 +509,31 @@ def test_tune_on_a_log_can_hold_a_group_of_sigmas(sim_run, tmp_path, capsys):
     assert json.loads((out / "tune.json").read_text())["fit_noise"] == "control"
     assert main(["tune", "--fit-noise", "control"]) == 2
     assert re.search("need a LOG", capsys.readouterr().err)
+
+
+def test_known_association_maps_sparse_ids_to_dense_slots(tmp_path):
+    """Known association takes slot = id: ids 7, 100007, 200007 need 3 slots, not 200008 (a
+    covariance of 1.3 TB), and the map keeps the log's own ids."""
+    dense = small_log()
+    sparse = dataclasses.replace(
+        dense,
+        obs_ids=np.where(dense.obs_ids >= 0, dense.obs_ids * 100000 + 7, -1),
+        landmark_ids=dense.landmark_ids * 100000 + 7,
+    )
+    write_log(tmp_path / "dense", dense)
+    write_log(tmp_path / "sparse", sparse)
+    a = replay.replay_job(tmp_path / "dense", tmp_path / "a", association="known", plots=False)
+    b = replay.replay_job(tmp_path / "sparse", tmp_path / "b", association="known", plots=False)
+    assert a["capacity"] == b["capacity"] == 3
+    np.testing.assert_array_equal(
+        np.loadtxt(tmp_path / "a" / "trajectory.tum"), np.loadtxt(tmp_path / "b" / "trajectory.tum")
+    )
+    ma = np.genfromtxt(tmp_path / "a" / "map.csv", delimiter=",", names=True)
+    mb = np.genfromtxt(tmp_path / "b" / "map.csv", delimiter=",", names=True)
+    np.testing.assert_array_equal(mb["true_id"], ma["true_id"] * 100000 + 7)
+    assert b["landmarks_matched"] == a["landmarks_matched"] and b["landmark_match"] == "ids"
+    np.testing.assert_array_equal(
+        js.filters.compact_ids(np.array([[5, -1], [9, 5]]))[0], [[0, -1], [1, 0]]
+    )
+    ids = np.array([0, 2, 1, -1])
+    assert js.filters.compact_ids(ids)[1] is None  # already dense: left as they are
