@@ -764,12 +764,9 @@ def evaluate(
             in_blind |= (gt_t > b0) & (gt_t < b1)
         a["blind"] = error_stats(errors[in_blind])
         report["ate"] = a
-        rel = []
-        for d in rpe_distances:
-            rel.append(_rpe_entry(G, pose, d, "m", gt_t))
-        for d in rpe_seconds:
-            rel.append(_rpe_entry(G, pose, d, "s", gt_t))
-        report["rpe"] = rel
+        report["rpe"] = [rpe(G, pose, delta=d, unit="m", t=gt_t) for d in rpe_distances] + [
+            rpe(G, pose, delta=d, unit="s", t=gt_t) for d in rpe_seconds
+        ]
         An = A if nees_alignment == alignment else align(G, pose, nees_alignment)
         pose = An.apply_pose(pose)
         cov = An.apply_cov(cov)
@@ -783,9 +780,7 @@ def evaluate(
             + "); band: two-sided 95 % chi-square of one fix"
         )
         report["nees"] = n
-    if landmarks is not None and map_xy is not None:
-        if groundtruth is None and alignment != "none":
-            A = Alignment(0.0, (0.0, 0.0), "none", 0)
+    if landmarks is not None and map_xy is not None:  # without ground truth A is the identity
         m_traj = map_error(
             landmarks, map_xy, alignment=A, true_ids=landmark_ids, est_ids=map_ids, gate=gate
         )
@@ -810,14 +805,6 @@ def evaluate(
     return Evaluation(
         report=jsonable(report), t=gt_t, groundtruth=G, pose=pose, pose_cov=cov, blind=blind
     )
-
-
-def _rpe_entry(G, pose, delta, unit, t):
-    try:
-        r = rpe(G, pose, delta=delta, unit=unit, t=t)
-    except ValueError as e:  # pragma: no cover - only bad deltas
-        return {"delta": delta, "unit": unit, "pairs": 0, "error": str(e)}
-    return r
 
 
 def short_summary(report: dict[str, Any]) -> dict[str, Any]:
