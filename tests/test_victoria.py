@@ -95,7 +95,7 @@ def vp_dir():
     missing = [f for f in need if not (VP / f).exists()]
     if missing:
         pytest.skip(f"Victoria Park data not found at {VP} (missing {missing}; shared data absent)")
-    pytest.importorskip("scipy.io", reason="reading the .mat files needs scipy ([data] extra)")
+    pytest.importorskip("scipy.io", reason="reading the .mat files needs scipy")
     return VP
 
 

@@ -3,7 +3,7 @@
 Reads the original ACFR files ``aa3_dr.mat`` (40 Hz dead reckoning) and ``aa3_gpsx.mat`` (GPS)
 and the tree detections ``tree_detections_rfs_slam/measurements.dat`` (K. Leung's RFS-SLAM
 extraction), all on the common clock, and converts them to the generic log format
-(`jaxslam.data.read_log`). MAT v5 reading needs scipy (``pip install 'jaxslam[data]'``),
+(`jaxslam.data.read_log`). MAT v5 reading uses scipy (a core dependency),
 imported only here.
 
 Conventions of the written log:
@@ -55,7 +55,7 @@ def _loadmat(path: str) -> dict[str, np.ndarray]:
         import scipy.io
     except ImportError:  # pragma: no cover - depends on the environment
         raise ImportError(
-            "reading the Victoria Park .mat files needs scipy: pip install 'jaxslam[data]'"
+            "reading the Victoria Park .mat files needs scipy: pip install scipy"
         ) from None
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such file")
