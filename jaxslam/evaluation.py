@@ -892,8 +892,12 @@ def read_map_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """The estimated map of a run folder's ``map.csv``: ``(xy (N, 2), true_id (N,))``
     (``-1`` where the id is unknown)."""
     path = os.fspath(path)
+    from ._text import read_text
     from .data._csv import _read_table
 
+    rows = [ln for ln in read_text(path).splitlines() if ln.strip() and not ln.startswith("#")]
+    if len(rows) <= 1:  # the header alone: a run that mapped no landmark
+        return np.zeros((0, 2)), np.zeros(0, int)
     tab, _ = _read_table(
         path, ("id", "x", "y"), ("true_id", "var_x", "cov_xy", "var_y"), integer=("id", "true_id")
     )
@@ -916,15 +920,13 @@ def evaluate_run(
     (`write_evaluation`) to `out_dir` (default `run_dir`). `config`: the ``log.json`` the
     replay used, if not the log's own (for the motion model and noise that propagate the
     estimate). Returns the report."""
-    import dataclasses as dc
-
     from .data import read_log, read_log_config
 
     run_dir = os.fspath(run_dir)
     est = Estimates.load(os.path.join(run_dir, "estimates.npz"))
     log = read_log(log_dir)
     if config is not None:
-        log = dc.replace(log, config=read_log_config(config))
+        log = dataclasses.replace(log, config=read_log_config(config))
     map_path = os.path.join(run_dir, "map.csv")
     map_xy = map_ids = None
     if os.path.exists(map_path):

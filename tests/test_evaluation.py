@@ -67,7 +67,7 @@ def test_umeyama_recovers_a_known_rigid_motion():
         E.align(ref, poses, "first")
 
 
-def test_map_assignment_counts_are_exact():
+def test_map_assignment_counts_are_exact(tmp_path):
     rng = np.random.default_rng(1)
     true = rng.uniform(-50, 50, size=(20, 2))
     true = true[np.argsort(true[:, 0])]
@@ -103,6 +103,12 @@ def test_map_assignment_counts_are_exact():
     assert m["alignment"]["theta"] == pytest.approx(0.4, abs=0.02)
     with pytest.raises(ValueError, match="gate"):
         E.map_error(true, est_frame, alignment=A, gate=0.0)
+    # a run that mapped nothing: every true landmark missed, its map.csv the header alone
+    m = E.map_error(true, np.zeros((0, 2)), alignment=A)
+    assert (m["matched"], m["missed"], m["spurious"], m["rmse"]) == (0, 20, 0, None)
+    (tmp_path / "map.csv").write_text("id,x,y,var_x,cov_xy,var_y,true_id\n")
+    xy, ids = E.read_map_csv(tmp_path / "map.csv")
+    assert xy.shape == (0, 2) and ids.shape == (0,)
 
 
 # -- RPE, NEES --------------------------------------------------------------------------------------
