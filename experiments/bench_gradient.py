@@ -42,7 +42,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import jaxslam as js  # noqa: E402
-import jaxslam.tuning as jt  # noqa: E402
 from jaxslam.bench import GRADIENT_MODES, gradient_cost, gradient_table  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -77,7 +76,7 @@ def main(argv=None):
     print(
         f"{jax.devices()[0].device_kind}, {os.cpu_count()} cores, float64: {args.runs} runs x "
         f"{K} epochs, {args.association} association, remat segment "
-        f"{jt.default_checkpoint(K)} (nested {jt.default_checkpoint(K, levels=2)}), compiler "
+        f"{js.filters.default_checkpoint(K)} (nested {js.filters.default_checkpoint(K, levels=2)}), compiler "
         f"options {options}"
     )
     rows = gradient_cost(

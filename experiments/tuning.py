@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 import jaxslam as js  # noqa: E402
 import jaxslam.plot as jplot  # noqa: E402
 import jaxslam.tuning as jt  # noqa: E402
+from jaxslam.jobs.tune import reference_dict  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 NAMES = ("sigma_v", "sigma_steer_deg", "sigma_range", "sigma_bearing_deg")
@@ -142,7 +143,7 @@ def main(argv=None):
         "true parameters": jt.consistency(filt, true, fresh, init_pose=pose0),
     }
     summ = {k: summarise(c, times, band, args.window) for k, c in curves.items()}
-    T, I, F = (jt.reference_dict(q) for q in (true, init, res.params))
+    T, I, F = (reference_dict(q) for q in (true, init, res.params))
     rel = {k: F[k] / T[k] - 1 for k in NAMES}
     sigmas_ok = all(abs(v) < 0.10 for v in rel.values())
 

@@ -71,9 +71,10 @@ def jsonable(obj):
 
 
 def write_json(path, obj) -> None:
+    """Write `obj` as JSON, atomically; non-finite floats become ``null`` (`jsonable`)."""
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=2, allow_nan=False)
+            json.dump(jsonable(obj), f, indent=2, allow_nan=False)
             f.write("\n")
 
 

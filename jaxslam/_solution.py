@@ -8,7 +8,7 @@ import equinox as eqx
 class RESULTS(eqx.Enumeration):
     """Outcome of a filter run. ``trace.result == RESULTS.successful`` for a good run."""
 
-    successful = ""
+    successful = "successful: every epoch was filtered"
     nonfinite = (
         "The filter produced a non-finite value (NaN or inf): check the controls and observations "
         "for NaN/inf and the noise parameters for positive-definiteness."
@@ -32,5 +32,5 @@ def result_name(code: int) -> str:
 
 
 def result_message(code: int) -> str:
-    """The message of a `RESULTS` code read back from an array (``""`` for success)."""
+    """The message of a `RESULTS` code read back from an array."""
     return RESULTS[getattr(RESULTS, result_name(code))]

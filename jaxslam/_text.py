@@ -61,6 +61,14 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
         raise ValueError(f"{path}: invalid JSON: nested too deeply") from None
 
 
+def read_json_object(path: str | os.PathLike) -> dict[str, Any]:
+    """A JSON object (a dict), a syntax error reported with file, line and column."""
+    obj = read_json(path)
+    if not isinstance(obj, dict):
+        raise ValueError(f"{os.fspath(path)}: expected a JSON object at the top level")
+    return obj
+
+
 def parse_float(text: str) -> float | None:
     """The number in a CSV cell (surrounding spaces allowed), or None if it is not one;
     ``nan``/``inf`` spellings give NaN/inf, and so does an overflow such as ``1e999``, for the

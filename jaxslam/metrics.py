@@ -124,9 +124,11 @@ def gated_chi2_sum_band(
 # -- per-run statistics (pure JAX, vmappable) -----------------------------------------------------
 
 
-def pose_error(truth: Float[Array, "*K 3"], estimate: Float[Array, "*K 3"]) -> Array:
-    """``truth - estimate`` with the heading wrapped."""
-    e = truth - estimate
+def pose_error(reference: Float[Array, "*K 3"], estimate: Float[Array, "*K 3"]) -> Array:
+    """The pose error ``reference - estimate`` (shape of the inputs, ``(*K, 3)``) with the
+    heading wrapped to ``[-pi, pi)``. Reference (the truth) first, as every metric here."""
+    _check_same_shape("pose_error", reference, estimate, last=(3,))
+    e = reference - estimate
     return e.at[..., 2].set(wrap_angle(e[..., 2]))
 
 
@@ -204,9 +206,28 @@ def rpe_errors(
     return jnp.sqrt((px - qx) ** 2 + (py - qy) ** 2), jnp.abs(wrap_angle(ph - qh))
 
 
-def align_rigid(est: Float[Array, "K 2"], ref: Float[Array, "K 2"]) -> tuple[Array, Array]:
-    """Best rigid 2-D alignment (rotation ``theta``, translation ``t``) of ``est`` onto ``ref``
-    in the least-squares sense (Horn/Umeyama without scale)."""
+def _check_same_shape(who, reference, estimate, last, ndim=None):
+    r, e = jnp.shape(reference), jnp.shape(estimate)
+    if r != e:
+        raise ValueError(f"{who}: reference and estimate differ in shape, {r} vs {e}")
+    if not r or r[-1] not in last or (ndim is not None and len(r) != ndim):
+        want = " or ".join(f"(K, {d})" if ndim == 2 else f"(..., {d})" for d in last)
+        raise ValueError(f"{who}: want {want} arrays, got shape {r}")
+
+
+def _positions(who, reference, estimate):
+    _check_same_shape(who, reference, estimate, last=(2, 3), ndim=2)
+    return jnp.asarray(reference)[:, :2], jnp.asarray(estimate)[:, :2]
+
+
+def align_rigid(
+    reference: Float[Array, "K _"], estimate: Float[Array, "K _"]
+) -> tuple[Array, Array]:
+    """The best rigid 2-D alignment of `estimate` onto `reference`, in the least-squares sense
+    (Horn/Umeyama without scale): the rotation angle ``theta`` (scalar) and translation ``t``
+    ``(2,)`` such that ``R(theta) p_est + t`` is closest to ``p_ref``. Takes positions
+    ``(K, 2)`` or poses ``(K, 3)`` (the heading is not used)."""
+    ref, est = _positions("align_rigid", reference, estimate)
     ce, cr = jnp.mean(est, axis=0), jnp.mean(ref, axis=0)
     a, b = est - ce, ref - cr
     theta = jnp.arctan2(jnp.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), jnp.sum(a * b))
@@ -215,9 +236,13 @@ def align_rigid(est: Float[Array, "K 2"], ref: Float[Array, "K 2"]) -> tuple[Arr
     return theta, cr - Rm @ ce
 
 
-def ate(est: Float[Array, "K 2"], ref: Float[Array, "K 2"]) -> Array:
-    """Absolute trajectory error: position RMSE after the best rigid alignment."""
-    theta, t = align_rigid(est, ref)
+def ate(reference: Float[Array, "K _"], estimate: Float[Array, "K _"]) -> Array:
+    """Absolute trajectory error (scalar): the position RMSE over all ``K`` rows after the best
+    rigid alignment of `estimate` onto `reference` (`align_rigid`; evo's ``--align`` without
+    scale). Takes positions ``(K, 2)`` or poses ``(K, 3)``, reference first. The full report,
+    with statistics and the alignment, is `jaxslam.evaluation.ate`."""
+    ref, est = _positions("ate", reference, estimate)
+    theta, t = align_rigid(ref, est)
     c, s = jnp.cos(theta), jnp.sin(theta)
     aligned = est @ jnp.array([[c, s], [-s, c]]) + t
     return jnp.sqrt(jnp.mean(jnp.sum((aligned - ref) ** 2, axis=-1)))

@@ -217,7 +217,7 @@ def run_metrics(
         "sq_heading": err[:, 2] ** 2,
         "failed": failed,
         "result": trace.result._value,
-        "ate": metrics.ate(trace.pose[:, :2], data.truth.pose[:, :2]),
+        "ate": metrics.ate(data.truth.pose, trace.pose),
         "landmark_rmse": metrics.landmark_rmse(means, active, ids, scenario.landmarks),
         "nis_sum": jnp.sum(jnp.where(upd, info.nis, 0.0)),
         "nis_count": jnp.sum(upd),

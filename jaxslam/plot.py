@@ -129,3 +129,40 @@ def errors(path, evaluation, *, title=""):
     fig.suptitle(f"{title}: {head}" if title else head, fontsize=10)
     fig.tight_layout()
     save(fig, path)
+
+
+def tuning(
+    path,
+    loss_history,
+    times,
+    series: dict[str, np.ndarray],
+    band=None,
+    *,
+    ylabel="average pose NEES (3 dof)",
+    reference=3.0,
+    title="",
+):
+    """The ``tune.png`` of `jaxslam tune`: the loss per solver step, and consistency curves (NEES with its chi-square
+    `band`, or NIS) before and after tuning."""
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4), layout="constrained")
+    h = np.asarray(loss_history)
+    a1.plot(np.arange(len(h)), h, "o-", ms=3)
+    a1.set_xlabel("solver step")
+    a1.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
+    a1.set_ylabel("loss")
+    a1.set_title("loss")
+    a1.grid(alpha=0.3)
+    for label, a in series.items():
+        a2.plot(times, a, lw=1, label=label)
+    if band is not None:
+        a2.axhspan(band[0], band[1], color="tab:green", alpha=0.2, label="95% band")
+    a2.axhline(reference, color="k", lw=0.5, ls="--")
+    a2.set_yscale("log")
+    a2.set_xlabel("time (s)")
+    a2.set_ylabel(ylabel)
+    a2.set_title("before and after tuning")
+    a2.legend(loc="best", fontsize=8)
+    a2.grid(alpha=0.3, which="both")
+    if title:
+        fig.suptitle(title)
+    save(fig, path)

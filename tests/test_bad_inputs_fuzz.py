@@ -1,5 +1,5 @@
 """Seeded fuzz test of the input checks: corrupted log folders (`jaxslam.data.read_log`),
-corrupted measurement files (`jaxslam.cli.load_measurements_npz`) and bad command lines
+corrupted measurement files (`jaxslam.data.load_measurements_npz`) and bad command lines
 (`jaxslam.cli.main`, called in-process).
 
 Every bad input must be refused with `ValueError` or `FileNotFoundError` (a command line: a
@@ -29,8 +29,9 @@ import numpy as np
 import pytest
 
 import jaxslam as js
-from jaxslam.cli import load_measurements_npz, main
+from jaxslam.cli import main
 from jaxslam.data import read_log, simulation_log, write_log
+from jaxslam.data._npz import load_measurements_npz
 
 jax.config.update("jax_enable_x64", True)
 
@@ -965,7 +966,8 @@ CLI_CASES = {  # id -> (argv, expected in the message: a file basename or option
     "replay-config-missing-file": ([*RP, "--config", "{nofile}"], Expect(NOFILE)),
     "replay-config-not-json": ([*RP, "--config", "{file}"], Expect("existing.txt", "any")),
     "replay-blocks-not-a-number": ([*RP, "--blocks", "x"], Expect(text=("--blocks",))),
-    "replay-filter-unknown": ([*RP, "--filter", "iekf"], Expect(text=("--filter",))),
+    "replay-filter-unknown": ([*RP, "--filter", "ukf"], Expect(text=("--filter",))),
+    "replay-filter-needs-the-truth": ([*RP, "--filter", "ekf-ideal"], Expect(text=("--filter",))),
     "replay-gate-accept-not-a-number": (
         [*RP, "--gate-accept", "wide"],
         Expect(text=("--gate-accept",)),

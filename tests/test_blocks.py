@@ -169,7 +169,7 @@ def test_cli_blocks_option(tmp_path, capsys):
 def test_replay_uses_blocks_only_where_they_repay_the_compile():
     from types import SimpleNamespace
 
-    from jaxslam.replay import _repays_blocks
+    from jaxslam.jobs.replay import _repays_blocks
 
     assert _repays_blocks(SimpleNamespace(num_epochs=7230), 500)  # Victoria Park
     assert not _repays_blocks(SimpleNamespace(num_epochs=280), 150)  # its first minute

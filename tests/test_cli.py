@@ -186,7 +186,8 @@ def test_montecarlo_ekf_ideal_agrees_with_the_api(tmp_path):
     ],
 )
 def test_filter_flags_build_the_variant(argv, expect):
-    from jaxslam.cli import _build_filter, build_parser
+    from jaxslam.cli import build_parser
+    from jaxslam.cli._options import build_filter as _build_filter
 
     args = build_parser().parse_args(["montecarlo", *argv])
     f = _build_filter(args, js.scenarios.loop())

@@ -47,7 +47,7 @@ def test_umeyama_recovers_a_known_rigid_motion():
     # with noise: the least-squares optimum, Horn's closed form in jaxslam.metrics agrees
     noisy = ref + rng.normal(size=ref.shape)
     A = E.align(noisy, est, "se2")
-    th2, t2 = js.metrics.align_rigid(jnp.asarray(est), jnp.asarray(noisy))
+    th2, t2 = js.metrics.align_rigid(jnp.asarray(noisy), jnp.asarray(est))
     assert A.theta == pytest.approx(float(th2), abs=1e-12)
     np.testing.assert_allclose(A.t, np.asarray(t2), atol=1e-10)
     cost = lambda th: np.sum(  # noqa: E731 - the alignment's cost, translation optimal

@@ -225,7 +225,7 @@ def test_rematerialisation_two_loops_does_not_store_every_epoch():
     remat, res_remat = stored("auto")
     assert any(Kfull in r.shape for r in res_plain)  # without: per-epoch residuals
     assert not any(Kfull in r.shape for r in res_remat)
-    c = jt.default_checkpoint(Kfull)
+    c = js.filters.default_checkpoint(Kfull)
     n_boundaries = -(-Kfull // c)
     assert remat < plain / 10
     # what is left is essentially the boundary covariances, O(K/c n^2), held packed: their
@@ -236,7 +236,7 @@ def test_rematerialisation_two_loops_does_not_store_every_epoch():
     # the segments read their epochs' data in place: no copy of it, (K/c, c, ...), is stored
     assert not any(r.shape[:1] == (Kfull // c,) and c in r.shape[1:] for r in res_remat)
     # nested segments store only the outer boundaries (the inner ones are rebuilt)
-    c1, c2 = jt.default_checkpoint(Kfull, levels=2)
+    c1, c2 = js.filters.default_checkpoint(Kfull, levels=2)
     assert c1 == c2 * c2 and c2 == round(Kfull ** (1 / 3))
     nested, _ = stored((c1, c2))
     assert nested < 1.1 * -(-Kfull // c1) * (n * (n + 1) // 2 + n) * 8 < remat / 3

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 import jaxslam as js
-from jaxslam import replay
 from jaxslam.cli import main
 from jaxslam.data import (
     Log,
@@ -26,6 +25,7 @@ from jaxslam.data import (
     validate_log,
     write_log,
 )
+from jaxslam.jobs import replay
 
 # -- a small hand-made log -------------------------------------------------------------------
 
@@ -380,7 +380,7 @@ def test_simulated_log_replays_like_the_simulator(sim_run, tmp_path):
     ref = js.run_filter(ekf, scn.noise(), m0, init_pose=jnp.asarray(scn.params["start_pose"]))
     out = tmp_path / "out"
     s = replay.replay_job(d, out)
-    assert s["result"] == "" and s["capacity"] == 2 * scn.num_landmarks
+    assert s["result"] == "successful" and s["capacity"] == 2 * scn.num_landmarks
     # trajectory.tum at full rate: the start, every control step, every scan's update
     tum = np.loadtxt(out / "trajectory.tum")
     K, S = m0.dt.shape
@@ -398,7 +398,7 @@ def test_simulated_log_replays_like_the_simulator(sim_run, tmp_path):
         np.stack([mp["x"], mp["y"]], 1), np.asarray(means)[np.asarray(active)], atol=1e-6
     )
     np.testing.assert_array_equal(mp["true_id"], np.asarray(ids)[np.asarray(active)])
-    ate = js.metrics.ate(ref.pose[:, :2], sim.truth.pose[:, :2])
+    ate = js.metrics.ate(sim.truth.pose, ref.pose)
     assert s["ate_vs_groundtruth"] == pytest.approx(float(ate), abs=1e-9)
     assert s["ate_pairs"] == scn.num_epochs
     assert s["landmark_rmse"] is not None and s["landmark_match"] == "ids"
@@ -457,12 +457,15 @@ def test_tune_on_a_log_recovers_the_noise_and_writes_a_replayable_log_json(sim_r
     assert np.all(err1 < 0.5 * err0), err1  # every sigma at least halves its log error
     assert r["loss_final"] < r["loss_initial"]
     s = replay.replay_job(wrong, tmp_path / "rep", config=out / "log.json", plots=False)
-    assert s["result"] == "" and s["noise_std"]["observation"]["range"] == fitted.obs_std[0]
+    assert (
+        s["result"] == "successful" and s["noise_std"]["observation"]["range"] == fitted.obs_std[0]
+    )
 
 
 def test_replay_reports_capacity_overflow_with_its_message(log_dir, tmp_path):
     s = replay.replay_job(log_dir, tmp_path / "o", capacity=1, plots=False)
-    assert s["result"].startswith("Landmark capacity exceeded") and s["landmarks_dropped"] > 0
+    assert s["result"] == "capacity_exceeded" and s["landmarks_dropped"] > 0
+    assert s["result_message"].startswith("Landmark capacity exceeded")
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["result"] == s["result"]
     assert (
         main(

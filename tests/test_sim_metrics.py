@@ -113,9 +113,18 @@ def test_ate_is_invariant_to_a_rigid_motion():
     th, t = 0.7, np.array([3.0, -2.0])
     Rm = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
     moved = est @ Rm.T + t
-    a0 = js.metrics.ate(jnp.asarray(est), jnp.asarray(ref))
-    a1 = js.metrics.ate(jnp.asarray(moved), jnp.asarray(ref))
+    a0 = js.metrics.ate(jnp.asarray(ref), jnp.asarray(est))
+    a1 = js.metrics.ate(reference=jnp.asarray(ref), estimate=jnp.asarray(moved))
     np.testing.assert_allclose(a0, a1, rtol=1e-10)
+    # poses (K, 3) give the positions' ATE: the heading is not used
+    pose = lambda xy, h: jnp.asarray(np.column_stack([xy, np.full(len(xy), h)]))  # noqa: E731
+    np.testing.assert_allclose(js.metrics.ate(pose(ref, 0.3), pose(moved, -2.0)), a0, rtol=1e-10)
+    with pytest.raises(ValueError, match=r"ate: reference and estimate differ in shape"):
+        js.metrics.ate(jnp.asarray(ref), jnp.asarray(est[:-1]))
+    with pytest.raises(ValueError, match=r"ate: want \(K, 2\) or \(K, 3\)"):
+        js.metrics.ate(jnp.zeros((5, 4)), jnp.zeros((5, 4)))
+    with pytest.raises(ValueError, match=r"pose_error: want \(\.\.\., 3\)"):
+        js.metrics.pose_error(jnp.zeros((5, 2)), jnp.zeros((5, 2)))
     assert float(a0) < np.sqrt(np.mean(np.sum((est - ref) ** 2, 1))) + 1e-12
 
 

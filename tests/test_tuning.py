@@ -15,6 +15,9 @@ import pytest
 
 import jaxslam as js
 from jaxslam import tuning as jt
+from jaxslam._io import jsonable
+from jaxslam.jobs.tune import tune_job
+from jaxslam.tuning._params import _resolve_spec
 
 RUNS, K = 8, 150
 STEER_BIAS = math.radians(1.0)
@@ -91,7 +94,7 @@ def test_tune_spec_selects_leaves(problem):
     _, _, filt, true, _ = problem
     spec = jt.tune_spec(true, steering_bias=True)
     assert jax.tree.structure(spec) == jax.tree.structure(true)
-    from_where = jt._resolve_spec(true, where_tuned)
+    from_where = _resolve_spec(true, where_tuned)
     assert jax.tree.leaves(spec) == jax.tree.leaves(from_where)
     dyn, frozen = eqx.partition(true, spec)
     assert len(jax.tree.leaves(dyn)) == 3  # two log-sigma vectors and the bias
@@ -171,11 +174,11 @@ def test_least_squares_finds_the_same_optimum(problem, fitted):
 def test_tune_job_writes_outputs(tmp_path):
     wp, lm = js.scenarios.loop_geometry()
     scn = js.Scenario.create(lm, wp[:4])  # a short course
-    out = jt.tune_job(
+    out = tune_job(
         scn, runs=4, seed=0, out_dir=tmp_path, fit_steering_bias=True, steering_bias_deg=1.0
     )
     d = json.loads((tmp_path / "tune.json").read_text())
-    assert d == json.loads(json.dumps(jt._finite(out)))
+    assert d == json.loads(json.dumps(jsonable(out)))
     for k in ("true", "initial", "fitted", "loss_history", "iterations", "fit_seconds"):
         assert k in d
     assert d["initial"]["sigma_v"] == pytest.approx(3 * d["true"]["sigma_v"])
@@ -190,7 +193,7 @@ def test_tune_job_on_a_log(tmp_path):
     wp, lm = js.scenarios.loop_geometry()
     scn = js.Scenario.create(lm, wp[:4])
     log = jt.simulate_runs(jr.key(5), scn, 2).measurements
-    out = jt.tune_job(scn, runs=0, seed=0, out_dir=tmp_path, data=log, max_steps=60)
+    out = tune_job(scn, runs=0, seed=0, out_dir=tmp_path, data=log, max_steps=60)
     assert out["data"] == "given" and out["true"] is None and out["runs"] == 2
     assert out["success"], out["result"]
     # The fitted filter's innovations are consistent (NIS per dof near 1); the x3 start's not.

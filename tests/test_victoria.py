@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 import jaxslam as js
-from jaxslam import replay
 from jaxslam.data import read_log, victoria_park_log
 from jaxslam.data._victoria import dead_reckoning, load_victoria_park_raw
+from jaxslam.jobs import replay
 
 try:
     from evo_check import evo_metric
@@ -217,7 +217,7 @@ def test_first_minute_replay_is_consistent(vp_log, tmp_path):
     d, _, _ = vp_log
     short = _first(d, tmp_path / "minute", 60.0)
     s = replay.replay_job(short, tmp_path / "out", capacity=150, plots=False)
-    assert s["result"] == ""
+    assert s["result"] == "successful"
     assert s["log_seconds"] == pytest.approx(60.0 - 0.852, abs=0.3)
     assert 30 < s["landmarks"] < 150 and s["landmarks_dropped"] == 0
     # NIS in a sane range: no divergence (NIS >> 1, observations turning into new landmarks)
@@ -278,7 +278,7 @@ def test_full_run(vp_log, tmp_path):
             }
         )
     )
-    assert s["result"] == "", s["result"]
+    assert s["result"] == "successful", s["result_message"]
     assert s["ate_vs_groundtruth"] < 10.0
     assert s["landmarks"] < s["capacity"]
     for f in ("trajectory.tum", "map.csv", "summary.json", "map.png", "nis.png"):

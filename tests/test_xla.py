@@ -77,7 +77,7 @@ def test_an_option_this_xla_lacks_gives_no_options(monkeypatch):
 
 def test_importing_the_package_does_not_start_jax():
     code = (
-        "import jax, jaxslam, jaxslam.tuning, jaxslam.montecarlo, jaxslam.replay\n"
+        "import jax, jaxslam, jaxslam.tuning, jaxslam.montecarlo, jaxslam.jobs.replay\n"
         "jax.config.update('jax_num_cpu_devices', 3)\n"  # raises once the backend is up
         "print(len(jax.devices('cpu')))\n"
     )

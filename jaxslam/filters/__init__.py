@@ -12,7 +12,12 @@ from ._association import (
     nearest_neighbour as nearest_neighbour,
 )
 from ._base import RUN_AXIS as RUN_AXIS, AbstractFilter as AbstractFilter
-from ._driver import SaveAt as SaveAt, Trace as Trace, run_filter as run_filter
+from ._driver import (
+    SaveAt as SaveAt,
+    Trace as Trace,
+    default_checkpoint as default_checkpoint,
+    run_filter as run_filter,
+)
 from ._ekf import (
     EKFSLAM as EKFSLAM,
     EKFInfo as EKFInfo,
@@ -29,4 +34,12 @@ from ._pose import (
     propagate_pose as propagate_pose,
     propagate_poses as propagate_poses,
     step_estimates as step_estimates,
+)
+from ._registry import (
+    FILTERS as FILTERS,
+    FilterSpec as FilterSpec,
+    filter_names as filter_names,
+    make_filter as make_filter,
+    register_filter as register_filter,
+    resampler_names as resampler_names,
 )

@@ -152,7 +152,7 @@ def run_filter(
       segment's residuals (``O((K / c + c) n^2)``, least at ``c ~ sqrt(K)``) at the price of one
       more forward pass. A remainder ``K mod c`` is a shorter last segment (static, no padding;
       it is a second copy of the scan body, so a ``c`` that divides ``K`` compiles faster, see
-      `jaxslam.tuning.default_checkpoint`). A tuple ``(c1, c2, ...)`` nests the segments:
+      `default_checkpoint`). A tuple ``(c1, c2, ...)`` nests the segments:
       each segment of ``c1`` epochs is scanned in checkpointed segments of ``c2``, and so on,
       so reverse mode stores ``K / c1 + c1 / c2 + ...`` boundaries plus ``c_last`` epochs of
       residuals (less memory, e.g. ``O(K^(1/3))`` states for two levels) at the price of one
@@ -332,3 +332,34 @@ def _grow(filt, body, state0, xs, length: int, blocks: tuple[int, ...]):
         if not last:  # pad on to the next block
             state = filt.resize_state(state, sizes[i + 1])
     return state, out
+
+
+def default_checkpoint(num_epochs: int, levels: int = 1) -> int | tuple[int, ...]:
+    """The rematerialisation segment for ``K`` epochs (`run_filter`'s `checkpoint_every`).
+
+    ``levels=1``: about ``sqrt(K)``, which minimises the reverse pass's memory for one level
+    (``K/c`` boundary states plus ``c`` epochs of residuals) at the price of one more forward
+    pass. A divisor of ``K`` within a factor 2 of ``sqrt(K)`` is preferred (the one with the
+    least ``K/c + c``): a remainder segment is a second copy of the scan body and roughly
+    doubles the compile time. Otherwise ``ceil(sqrt(K))`` with a remainder.
+
+    ``levels=L > 1``: nested segments ``(c_1, ..., c_L)``, ``c_i = s^(L + 1 - i)`` with
+    ``s ~ K^(1/(L+1))`` (each a multiple of the next, so only the outermost level has a
+    remainder), so that reverse mode stores ``~ L K^(1/(L+1))`` boundary states plus
+    ``c_L ~ K^(1/(L+1))`` epochs of residuals, at the price of ``L`` forward passes more than
+    none (each segment of a level is rerun to rebuild the boundaries of the next).
+    """
+    K = int(num_epochs)
+    if int(levels) != levels or levels < 1:
+        raise ValueError(f"default_checkpoint: levels must be a positive integer, got {levels!r}")
+    levels = int(levels)
+    if levels > 1:
+        step = max(2, round(K ** (1 / (levels + 1))))
+        return tuple(step ** (levels + 1 - i) for i in range(1, levels + 1))
+    if K < 4:
+        return max(K, 1)
+    r = math.sqrt(K)
+    divisors = [c for c in range(max(1, math.ceil(r / 2)), int(2 * r) + 1) if K % c == 0]
+    if divisors:
+        return min(divisors, key=lambda c: (K // c + c, c))
+    return math.ceil(r)

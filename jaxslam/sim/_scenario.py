@@ -13,7 +13,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._misc import wrap_angle
-from .._text import read_json
+from .._text import read_json_object
 from ..models import Bicycle, NoiseParams, RangeBearing
 
 # Every tunable parameter of the reference simulator (SLAM_REFERENCE §4) with its default.
@@ -166,14 +166,6 @@ class Scenario(eqx.Module):
         """Override parameters from a JSON file (an object of `DEFAULTS` keys, optionally with
         ``landmarks``/``waypoints`` lists)."""
         return self.replace(**read_json_object(path))
-
-
-def read_json_object(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a JSON object, reporting file, line and column of a syntax error."""
-    obj = read_json(path)
-    if not isinstance(obj, dict):
-        raise ValueError(f"{os.fspath(path)}: expected a JSON object at the top level")
-    return obj
 
 
 class _FrozenDict(dict):

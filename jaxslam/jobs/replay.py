@@ -3,7 +3,7 @@
 ```python
 import jax
 jax.config.update("jax_enable_x64", True)
-from jaxslam import replay
+from jaxslam.jobs import replay
 
 replay.convert_victoria_park("../shared/data/victoria_park", "vp_log")
 summary = replay.replay_job("vp_log", "out_vp", filter="ekf", association="nn")
@@ -39,11 +39,12 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_path, jsonable, write_json
-from ._xla import filter_compiler_options
-from .evaluation import Estimates, evaluate_log, short_summary, write_evaluation, write_tum
+from .._io import atomic_path, jsonable, write_json
+from .._xla import filter_compiler_options
+from ..evaluation import Estimates, evaluate_log, short_summary, write_evaluation, write_tum
+from ..filters import filter_names
 
-FILTERS = ("ekf", "fastslam2")
+FILTERS = filter_names(simulation=False)  # a log has no truth for the ideal EKF
 ASSOCIATIONS = ("known", "nn", "jcbb")
 
 
@@ -60,7 +61,8 @@ class ReplayResult:
     map_cov: np.ndarray  # (N, 2, 2)
     map_active: np.ndarray  # (N,)
     map_ids: np.ndarray  # (N,)
-    result: str  # "" on success, else the failure message
+    result: str  # the `RESULTS` name: "successful", "capacity_exceeded", ...
+    message: str  # what it means
     dropped_landmarks: int  # new landmarks refused for lack of capacity
     compile_seconds: float
     seconds: float  # filtering time without compilation
@@ -99,7 +101,9 @@ def replay(
     **Arguments:**
 
     - `log`: the log, or the path of a log folder.
-    - `filter`: ``"ekf"`` (`EKFSLAM`) or ``"fastslam2"`` (FastSLAM 2.0, `num_particles`).
+    - `filter`: a name from `jaxslam.filters.filter_names(simulation=False)`: ``"ekf"``
+      (`EKFSLAM`), ``"iekf"``, ``"ekf-fej"``, ``"fastslam1"``, ``"fastslam2"`` (with
+      `num_particles`).
     - `association`: ``"known"`` (the observations' ids), ``"nn"`` or ``"jcbb"`` (as the filter
       supports them).
     - `capacity`: landmark slots (static; the cost of an EKF epoch grows with its square).
@@ -124,8 +128,8 @@ def replay(
     """
     import jax
 
-    from . import filters as F
-    from ._solution import result_message
+    from .. import filters as F
+    from .._solution import result_message, result_name
 
     log, filt, params, ep, key, pose0, cov0, st = _setup(
         log,
@@ -175,7 +179,7 @@ def replay(
         "update": update,
         "max_steps": max_steps,
         "min_range": float(cfg.filter.get("min_range", 0.0) if min_range is None else min_range),
-        "max_range": _finite_or_none(
+        "max_range": jsonable(  # None: no limit
             float(cfg.filter.get("max_range", math.inf) if max_range is None else max_range)
         ),
         "epochs": int(meas.num_epochs),
@@ -189,7 +193,7 @@ def replay(
             "observation": dict(zip(("range", "bearing"), np.asarray(params.obs_std).tolist())),
         },
     }
-    if filter == "fastslam2":
+    if filt.needs_key:  # a particle filter
         settings.update(num_particles=num_particles, seed=seed)
     else:
         settings.update(blocks=list(filt.blocks))
@@ -203,7 +207,8 @@ def replay(
         map_cov=np.asarray(covs),
         map_active=np.asarray(active),
         map_ids=np.asarray(ids),
-        result=result_message(code),
+        result=result_name(code),
+        message=result_message(code),
         dropped_landmarks=dropped,
         compile_seconds=t1 - t0,
         seconds=t2 - t1,
@@ -238,8 +243,8 @@ def _setup(
     import jax.numpy as jnp
     import jax.random as jr
 
-    from . import filters as F
-    from .data import Log, read_log
+    from .. import filters as F
+    from ..data import Log, read_log
 
     if not isinstance(log, Log):
         log = read_log(log)
@@ -273,14 +278,14 @@ def _setup(
     motion, sensor = cfg.motion_model(), cfg.sensor()
     params = cfg.noise() if noise is None else noise
     kw = dict(association=association, gate_accept=ga, gate_new=gn)
-    if filter == "ekf":
+    if F.FILTERS[filter].cls is F.EKFSLAM:
         if isinstance(blocks, str) and blocks == "auto" and not _repays_blocks(meas, capacity):
             blocks = 0
-        filt = F.EKFSLAM(motion, sensor, capacity, update_mode=update, blocks=blocks, **kw)
-        key = None
+        kw.update(update_mode=update, blocks=blocks)
     else:
-        filt = F.FastSLAM(motion, sensor, capacity, num_particles=num_particles, version=2, **kw)
-        key = jr.key(seed)
+        kw.update(num_particles=num_particles)
+    filt = F.make_filter(filter, motion=motion, sensor=sensor, capacity=capacity, **kw)
+    key = jr.key(seed) if filt.needs_key else None
     dtype = meas.controls.dtype
     pose0 = jnp.asarray(cfg.initial_pose, dtype)
     cov0 = jnp.asarray(cfg.initial_cov, dtype)
@@ -298,13 +303,6 @@ def _repays_blocks(meas, capacity: int) -> bool:
     return meas.num_epochs * n * n >= 2e9
 
 
-def _finite_or_none(v: float):
-    return v if math.isfinite(v) else None
-
-
-# -- statistics ---------------------------------------------------------------------------------
-
-
 def nis_statistics(res: ReplayResult, gate_accept: float) -> dict[str, Any]:
     """NIS of the updated observations: the mean (with what a consistent filter gives under the
     acceptance gate, ``E[chi2_2 | chi2_2 < gate]``), and the fraction of epochs whose summed NIS
@@ -313,7 +311,7 @@ def nis_statistics(res: ReplayResult, gate_accept: float) -> dict[str, Any]:
     below the gate (`fraction_nis_inside_gated_band`, `jaxslam.metrics.gated_chi2_sum_band`;
     nearest neighbour and JCBB accept an observation only below the gate, known association
     gates nothing and the two bands are the same)."""
-    from .metrics import chi2_ppf, gated_chi2_sum_band
+    from ..metrics import chi2_ppf, gated_chi2_sum_band
 
     upd = res.assoc >= 0
     n = int(upd.sum())
@@ -419,12 +417,15 @@ def replay_job(
 
     Arguments as `replay`; `plots=False` skips ``map.png`` and ``nis.png``; `config`: a
     ``log.json`` to use instead of the log's own (e.g. the one `tune_log` writes); `seconds`:
-    replay only the first `seconds` of the log (`Log.head`). Returns the
-    summary (also written as ``summary.json``); ``summary["result"]`` is empty on success, else
-    the failure (e.g. capacity exceeded), in which case the estimates are still written.
+    replay only the first `seconds` of the log (`Log.head`).
+
+    **Returns:** the summary (also written as ``summary.json``). ``summary["result"]`` is
+    ``"successful"`` or the name of the failure (a `jaxslam.RESULTS` name such as
+    ``"capacity_exceeded"``), ``summary["result_message"]`` what it means; the estimates are
+    written either way.
     """
-    from . import __version__
-    from .data import read_log, read_log_config
+    from .._version import __version__
+    from ..data import read_log, read_log_config
 
     log_dir, out_dir = os.fspath(log_dir), os.fspath(out_dir)
     log = read_log(log_dir)
@@ -457,6 +458,7 @@ def replay_job(
         "log": os.path.abspath(log_dir),
         **res.settings,
         "result": res.result,
+        "result_message": res.message,
         "seconds": res.seconds,
         "compile_seconds": res.compile_seconds,
         "estimates_seconds": res.estimates_seconds,
@@ -485,7 +487,7 @@ def replay_job(
     write_map_csv(os.path.join(out_dir, "map.csv"), res)
     if ev is not None:
         write_evaluation(out_dir, ev, plots=plots, title=f"{filter} / {association}")
-    write_json(os.path.join(out_dir, "summary.json"), jsonable(summary))
+    write_json(os.path.join(out_dir, "summary.json"), summary)
     if plots:
         gt_in_map = None
         if ev is not None and len(ev.t):
@@ -500,7 +502,7 @@ def replay_job(
 
 
 def _plot_map(out_dir, log, res, gt_aligned, summary):
-    from . import plot
+    from .. import plot
 
     name = log.config.meta.get("name", "")
     label = "GPS (aligned)" if name == "victoria_park" else "ground truth (aligned)"
@@ -525,149 +527,7 @@ def _plot_map(out_dir, log, res, gt_aligned, summary):
 def convert_victoria_park(data_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict:
     """Convert the ACFR Victoria Park files in `data_dir` to a generic log folder `out_dir`
     (`jaxslam.data.victoria_park_log`); returns `jaxslam.data.validate_log` of the result."""
-    from .data import validate_log, victoria_park_log, write_log
+    from ..data import validate_log, victoria_park_log, write_log
 
     write_log(out_dir, victoria_park_log(data_dir))
     return validate_log(out_dir)
-
-
-def tune_log(
-    log_dir: str | os.PathLike,
-    out_dir: str | os.PathLike,
-    *,
-    seconds: float | None = None,
-    association: str = "nn",
-    capacity: int | None = None,
-    fit_steering_bias: bool = False,
-    fit_noise: str = "all",
-    config: str | os.PathLike | None = None,
-    solver: str = "bfgs",
-    max_steps: int = 30,
-    progress=None,
-) -> dict[str, Any]:
-    """Fit a log's noise sigmas (and optionally a steering bias) by maximising EKF-SLAM's
-    innovation likelihood on the log, from the log's own values, and write them in the
-    ``log.json`` form.
-
-    The fit runs on the first `seconds` of the log (default: all of it; reverse mode over a
-    long log costs a few forward passes per solver step, see `jaxslam.tuning.fit`). With
-    nearest-neighbour association the set of accepted observations depends on the noise, so the
-    likelihood is not that of fixed data and favours larger noise somewhat (see
-    `jaxslam.tuning.innovation_nll`); with ids in the log use ``association="known"``.
-
-    `fit_noise`: which sigmas are fitted, ``"all"``, ``"control"`` or ``"observation"`` (the
-    others are held at the log's values). `config`: start from this ``log.json`` instead of the
-    log's own (e.g. to continue an earlier fit).
-
-    Writes, atomically, ``out_dir/log.json`` (the log's ``log.json`` with the fitted noise,
-    and the steering bias in ``meta.fitted_steering_bias`` if fitted: replay with it by
-    copying it over the log's, or ``jaxslam replay LOGDIR --config out_dir/log.json``) and
-    ``out_dir/tune.json`` (initial and fitted sigmas, loss history, iterations, seconds, NIS per
-    degree of freedom before and after on the fitted segment). Returns the ``tune.json``
-    object.
-    """
-    import jax
-    import optimistix as optx
-
-    from . import __version__, filters as F
-    from .tuning import ModelParams, fit, tune_spec
-
-    solvers = {
-        "bfgs": lambda: optx.BFGS(rtol=1e-6, atol=1e-6),
-        "lm": lambda: optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6),
-    }
-    if solver not in solvers:
-        raise ValueError(f"tune_log: solver must be one of {sorted(solvers)}, got {solver!r}")
-    if association not in ("known", "nn"):
-        raise ValueError(f"tune_log: association must be 'known' or 'nn', got {association!r}")
-    if seconds is not None and not seconds > 0:
-        raise ValueError(f"tune_log: seconds must be > 0, got {seconds}")
-    groups = {"all": (True, True), "control": (True, False), "observation": (False, True)}
-    if fit_noise not in groups:
-        raise ValueError(f"tune_log: fit_noise must be one of {sorted(groups)}, got {fit_noise!r}")
-    from .data import read_log, read_log_config
-
-    log = read_log(log_dir)
-    if config is not None:
-        log = dataclasses.replace(log, config=read_log_config(config))
-    log, filt, params, ep, _, pose0, cov0, st = _setup(
-        log, association=association, capacity=capacity
-    )
-    t = np.asarray(ep.t)
-    K = len(t) if seconds is None else int(np.searchsorted(t, t[0] + seconds, side="right"))
-    if K < 2:
-        raise ValueError(f"tune_log: the first {seconds} s of the log hold fewer than 2 scans")
-    meas = jax.tree.map(lambda a: a[:K], ep.measurements)
-    init = ModelParams.from_filter(filt, params)
-    fit_c, fit_o = groups[fit_noise]
-    spec = tune_spec(init, control_noise=fit_c, obs_noise=fit_o, steering_bias=fit_steering_bias)
-    res = fit(
-        filt,
-        init,
-        meas,
-        loss="nll",
-        tune=spec,
-        solver=solvers[solver](),
-        max_steps=max_steps,
-        init_pose=pose0,
-        init_cov=cov0,
-        progress=progress,
-    )
-    cfg = log.config
-    fitted_noise = res.params.noise
-    new_cfg = cfg.replace(
-        control_std=tuple(float(v) for v in np.asarray(fitted_noise.control_std)),
-        obs_std=tuple(float(v) for v in np.asarray(fitted_noise.obs_std)),
-    )
-    if fit_steering_bias:
-        meta = dict(new_cfg.meta)
-        meta["fitted_steering_bias"] = float(res.params.steering_bias)
-        new_cfg = new_cfg.replace(meta=meta)
-
-    def nis_per_dof(q):
-        f, noise = q.apply(filt)
-        tr = jax.jit(
-            lambda m: F.run_filter(f, noise, m, init_pose=pose0, init_cov=cov0, throw=False)
-        )(meas)
-        nis, upd = np.asarray(tr.info.nis), np.asarray(tr.info.assoc) >= 0
-        return float(nis[upd].sum() / (2 * max(int(upd.sum()), 1))), int(upd.sum())
-
-    before, n_before = nis_per_dof(init)
-    after, n_after = nis_per_dof(res.params)
-    std = lambda n: {  # noqa: E731
-        "control": dict(zip(cfg.control_columns, np.asarray(n.control_std).tolist())),
-        "nominal_dt": cfg.nominal_dt,
-        "observation": dict(zip(("range", "bearing"), np.asarray(n.obs_std).tolist())),
-    }
-    out = {
-        "jaxslam_version": __version__,
-        "command": "tune",
-        "log": os.path.abspath(os.fspath(log_dir)),
-        "association": association,
-        "fit_noise": fit_noise,
-        "capacity": st["capacity"],
-        "epochs": K,
-        "log_seconds": float(t[K - 1] - t[0]),
-        "solver": solver,
-        "initial": {"noise_std": std(init.noise)},
-        "fitted": {
-            "noise_std": std(fitted_noise),
-            **({"steering_bias": float(res.params.steering_bias)} if fit_steering_bias else {}),
-        },
-        "loss_initial": float(res.loss_history[0]),
-        "loss_final": res.loss,
-        "loss_history": [float(x) for x in res.loss_history],
-        "iterations": res.num_steps,
-        "result": res.message,
-        "success": res.success,
-        "fit_seconds": res.seconds,
-        "nis_per_dof_before": before,
-        "nis_per_dof_after": after,
-        "updates_before": n_before,
-        "updates_after": n_after,
-    }
-    out_dir = os.fspath(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
-    write_json(os.path.join(out_dir, "log.json"), new_cfg.to_dict())
-    write_json(os.path.join(out_dir, "tune.json"), jsonable(out))
-    return out
