@@ -1,4 +1,5 @@
-"""Readers for the plain-text tables users bring, with file-and-line error messages."""
+"""Plain-text tables: a reader for the headed CSVs users bring (every problem reported with the
+file and line) and the writer of a log's streams."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import os
 
 import numpy as np
 
+from .._io import atomic_path
 from .._text import INT_ID_MAX, parse_float, parse_int, read_text
 
 
@@ -118,3 +120,28 @@ def _read_table(
         if c in idx:
             out[c] = np.asarray(cols[c], dtype=np.int64 if c in integer else float)
     return out, np.asarray(lines)
+
+
+def _fmt(v) -> str:
+    return repr(float(v))  # shortest round-trip form: write -> read is exact
+
+
+def _write_csv(path: str, header: list[str], columns: list[np.ndarray], kinds: list[str]) -> None:
+    """Write `columns` under `header`, atomically: ``"int"`` columns as integers (empty where
+    negative, i.e. unknown), the others as floats in their shortest round-trip form (empty
+    where NaN), so that `_read_table` reads back the same numbers."""
+    n = len(columns[0]) if columns else 0
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8", newline="") as fh:
+            fh.write(",".join(header) + "\n")
+            for r in range(n):
+                fields = []
+                for col, kind in zip(columns, kinds):
+                    v = col[r]
+                    if kind == "int":
+                        fields.append("" if v < 0 else str(int(v)))
+                    elif isinstance(v, float | np.floating) and math.isnan(v):
+                        fields.append("")
+                    else:
+                        fields.append(_fmt(v))
+                fh.write(",".join(fields) + "\n")

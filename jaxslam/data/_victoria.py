@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from ._log import Log, LogConfig
+from ._log import Log
+from ._log_config import LogConfig
 
 # The ACFR clock offset of the derived files' time base (first GPS sample), ms.
 T0_MS = 20967

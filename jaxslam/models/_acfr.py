@@ -9,9 +9,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._misc import wrap_if_needed
-from ._base import AbstractMotionModel
+from ._base import AbstractMotionModel, register_motion_model
 
 
+@register_motion_model(
+    "acfr_ute",
+    controls=("v", "steer"),
+    params={"L": 2.83, "H": 0.76, "a": 0.95, "b": 0.5},  # the Victoria Park ute
+    positive=("L",),
+)
 class AcfrUte(AbstractMotionModel):
     """The ACFR ute of the Victoria Park data set (Guivant & Nebot 2001), control
     ``(v_e, alpha)``: the speed measured by the encoder on the rear-left wheel and the front

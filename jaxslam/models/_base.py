@@ -1,8 +1,11 @@
-"""Abstract motion and observation models."""
+"""Abstract motion and observation models, and the registry of the motion models a log names."""
 
 from __future__ import annotations
 
 import abc
+import dataclasses
+import types
+from collections.abc import Callable, Mapping, Sequence
 from typing import ClassVar
 
 import equinox as eqx
@@ -167,3 +170,97 @@ class AbstractObservationModel(eqx.Module):
     ) -> tuple[Float[Array, "2 3"], Float[Array, "2 o"]]:
         """Jacobians ``(G_v, G_z)`` of the inverse observation."""
         return jax.jacfwd(self.inverse, argnums=(0, 1))(pose, z)
+
+
+# -- the motion models a log.json can name ------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class LoggedMotionModel:
+    """How a motion model appears in a log (`jaxslam.data.LogConfig`): its ``motion.model``
+    name, the control columns of ``controls.csv``, its ``motion.*`` parameters with their
+    defaults (None: required) and those that must be > 0, and how it is built from them."""
+
+    name: str
+    model: type[AbstractMotionModel]
+    controls: tuple[str, ...]
+    params: Mapping[str, float | None]
+    positive: frozenset[str]
+    build: Callable[..., AbstractMotionModel]
+
+    def from_params(self, params: Mapping[str, float]) -> AbstractMotionModel:
+        """The model with the (validated) parameters of a log, passed as keywords."""
+        return self.build(**params)
+
+
+_MOTION_MODELS: dict[str, LoggedMotionModel] = {}
+
+
+def register_motion_model(
+    name: str,
+    *,
+    controls: Sequence[str],
+    params: Mapping[str, float | None] | None = None,
+    positive: Sequence[str] = (),
+    build: Callable[..., AbstractMotionModel] | None = None,
+):
+    """A class decorator that makes a motion model readable from a log by `name`.
+
+    **Arguments:**
+
+    - `name`: the ``motion.model`` value of ``log.json``.
+    - `controls`: the names of its control columns in ``controls.csv`` (one per control).
+    - `params`: its ``motion.*`` parameters, each with its default (None: required); the
+      defaults also fill in a parameter the file leaves out.
+    - `positive`: the parameters that must be > 0.
+    - `build`: called with the parameters as keywords (default: the class itself).
+
+    Registration order is the order `motion_model_registry` lists the models in (and error
+    messages name them in)."""
+    params = dict(params or {})
+    positive = frozenset(positive)
+
+    def register(cls):
+        if not (isinstance(cls, type) and issubclass(cls, AbstractMotionModel)):
+            raise TypeError(f"register_motion_model: {cls!r} is not an AbstractMotionModel")
+        if not isinstance(name, str) or not name:
+            raise ValueError(
+                f"register_motion_model: name must be a non-empty string, got {name!r}"
+            )
+        dim = getattr(cls, "control_dim", None)
+        if isinstance(dim, int) and dim != len(controls):
+            raise ValueError(
+                f"register_motion_model: {cls.__qualname__} takes {dim} controls, "
+                f"{len(controls)} control columns given: {list(controls)}"
+            )
+        if name in _MOTION_MODELS:
+            raise ValueError(
+                f"register_motion_model: {name!r} is already the log name of "
+                f"{_MOTION_MODELS[name].model.__qualname__}"
+            )
+        if not positive <= set(params):
+            raise ValueError(
+                f"register_motion_model: positive parameters {sorted(positive - set(params))} "
+                f"of {name!r} are not among its parameters {sorted(params)}"
+            )
+        _MOTION_MODELS[name] = LoggedMotionModel(
+            name=name,
+            model=cls,
+            controls=tuple(controls),
+            params=types.MappingProxyType(params),
+            positive=positive,
+            build=cls if build is None else build,
+        )
+        return cls
+
+    return register
+
+
+def unregister_motion_model(name: str) -> LoggedMotionModel:
+    """Remove the log name `name` (e.g. a model a test registered); returns its entry."""
+    return _MOTION_MODELS.pop(name)
+
+
+def motion_model_registry() -> Mapping[str, LoggedMotionModel]:
+    """The motion models a log can name, by name, in registration order (a read-only view)."""
+    return types.MappingProxyType(_MOTION_MODELS)

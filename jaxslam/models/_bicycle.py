@@ -6,9 +6,12 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._misc import wrap_angle
-from ._base import AbstractMotionModel
+from ._base import AbstractMotionModel, register_motion_model
 
 
+@register_motion_model(
+    "bicycle", controls=("v", "steer"), params={"wheelbase": None}, positive=("wheelbase",)
+)
 class Bicycle(AbstractMotionModel):
     """The reference vehicle: a front-wheel-referenced bicycle, control ``(V, G)``.
 

@@ -5,9 +5,10 @@ from typing import ClassVar
 import jax.numpy as jnp
 
 from .._misc import wrap_angle
-from ._base import AbstractMotionModel
+from ._base import AbstractMotionModel, register_motion_model
 
 
+@register_motion_model("unicycle", controls=("v", "omega"))
 class Unicycle(AbstractMotionModel):
     """A unicycle, control ``(v, omega)``: ``x += v dt cos(phi)``, ``y += v dt sin(phi)``,
     ``phi += omega dt``."""

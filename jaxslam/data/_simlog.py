@@ -1,0 +1,73 @@
+"""The generic log of a simulated run (`jaxslam.simulate` output as a `Log`)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._log import Log
+from ._log_config import LogConfig
+
+
+def simulation_log(scenario, sim, *, with_ids: bool = True) -> Log:
+    """The generic log of one simulated run (`jaxslam.simulate` output, no batch axis): the
+    scenario's bicycle, sensor and noise (control sigmas per ``scenario.dt``), its start pose,
+    the noisy controls at their step times, every epoch's observations (with the true ids if
+    `with_ids`; an epoch without any is written as an empty scan), the true poses as ground truth
+    and the true landmarks; the recommended filter settings are the scenario's gates and twice
+    as many landmark slots as landmarks (room for spurious nearest-neighbour landmarks)."""
+    p = scenario.params
+    meas, truth = sim.measurements, sim.truth
+    cfg = LogConfig(
+        motion="bicycle",
+        motion_params={"wheelbase": float(p["wheelbase"])},
+        nominal_dt=float(p["dt"]),
+        control_std=(float(p["sigma_v"]), math.radians(p["sigma_steer_deg"])),
+        obs_std=(float(p["sigma_range"]), math.radians(p["sigma_bearing_deg"])),
+        max_range=float(p["max_range"]),
+        half_fov=math.radians(p["half_fov_deg"]),
+        initial_pose=tuple(float(v) for v in p["start_pose"]),
+        initial_time=0.0,
+        filter={
+            "capacity": 2 * int(scenario.num_landmarks),  # room for spurious NN landmarks
+            "gate_accept": float(p["gate_accept"]),
+            "gate_new": float(p["gate_new"]),
+        },
+        meta={"source": "jaxslam.simulate"},
+    )
+    dt = np.asarray(meas.dt, dtype=float)
+    controls = np.asarray(meas.controls, dtype=float).reshape(-1, 2)
+    t_epoch = np.asarray(truth.t, dtype=float)
+    # step start times, accumulated from each epoch's start (no drift over the run)
+    t_prev = np.concatenate([[0.0], t_epoch[:-1]])
+    within = np.concatenate([np.zeros((dt.shape[0], 1)), np.cumsum(dt, axis=1)[:, :-1]], axis=1)
+    t_steps = (t_prev[:, None] + within).ravel()
+    keep = dt.ravel() > 0
+    valid = np.asarray(meas.valid)
+    z = np.asarray(meas.z, dtype=float)
+    ids = np.asarray(meas.ids)
+    obs_t, obs, obs_ids = [], [], []
+    for k in range(len(t_epoch)):
+        sel = np.nonzero(valid[k])[0]
+        if len(sel) == 0:
+            obs_t.append(t_epoch[k])
+            obs.append([math.nan, math.nan])
+            obs_ids.append(-1)
+            continue
+        obs_t.extend([t_epoch[k]] * len(sel))
+        obs.extend(z[k, sel].tolist())
+        obs_ids.extend(ids[k, sel].tolist())
+    lm = np.asarray(scenario.landmarks, dtype=float)
+    return Log(
+        config=cfg,
+        control_t=t_steps[keep],
+        controls=controls[keep],
+        obs_t=np.asarray(obs_t),
+        obs=np.asarray(obs, dtype=float),
+        obs_ids=np.asarray(obs_ids, dtype=np.int64) if with_ids else None,
+        groundtruth_t=t_epoch,
+        groundtruth=np.asarray(truth.pose, dtype=float),
+        landmarks=lm,
+        landmark_ids=np.arange(len(lm)),
+    )
