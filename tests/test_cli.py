@@ -289,3 +289,28 @@ def test_compile_cache_is_filled_then_used_and_can_be_off(tmp_path):
         b = np.load(tmp_path / name / "results.npz")
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_info_lists_what_is_registered(capsys):
+    """`jaxslam info --json` reports the registries themselves: a filter variant registered at
+    run time is listed, and is a --filter choice of a freshly built parser."""
+    from jaxslam.cli import build_parser
+    from jaxslam.filters import FILTERS, FilterSpec, register_filter
+
+    spec = register_filter(
+        FilterSpec("ekf-joseph", js.EKFSLAM, {"form": "joseph"}, {}, "the Joseph-form update")
+    )
+    try:
+        assert main(["info", "--json"]) == 0
+        got = json.loads(capsys.readouterr().out)
+        assert got["filters"] == list(js.filters.filter_names()) and "ekf-joseph" in got["filters"]
+        assert got["resamplers"] == list(js.filters.RESAMPLERS)
+        assert got["motion_models"] == list(js.models.motion_model_registry())
+        args = build_parser().parse_args(["montecarlo", "--filter", "ekf-joseph"])
+        assert args.filter == "ekf-joseph"
+        f = js.make_filter("ekf-joseph", js.scenarios.loop())
+        assert f.form == "joseph" and spec.cls is js.EKFSLAM
+    finally:
+        del FILTERS["ekf-joseph"]
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["montecarlo", "--filter", "ekf-joseph"])

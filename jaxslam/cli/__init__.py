@@ -10,8 +10,8 @@ from ._exit import (
     EXIT_OK as EXIT_OK,
 )
 from ._main import (
-    COMMANDS as COMMANDS,
     build_parser as build_parser,
     check_output as check_output,
+    commands as commands,
     main as main,
 )

@@ -1,6 +1,7 @@
-"""The ``jaxslam`` command line. Each subcommand is one module of this package with ``HELP``
-(and optionally ``DESCRIPTION``), ``OUTPUTS`` (the paths it writes, checked before any work),
-``add_arguments(parser)`` and ``run(args) -> exit code``; `COMMANDS` lists them in order."""
+"""The ``jaxslam`` command line. Each subcommand is one public module of this package with
+``HELP`` (and optionally ``DESCRIPTION`` and ``ORDER``, its place in the help), ``OUTPUTS``
+(the paths it writes, checked before any work), ``add_arguments(parser)`` and
+``run(args) -> exit code``: a new subcommand is one new file, found by `commands`."""
 
 from __future__ import annotations
 
@@ -11,11 +12,19 @@ import sys
 from . import _options
 from ._exit import EXIT_BAD_INPUT, EXIT_INTERNAL
 
-COMMANDS = ("montecarlo", "simulate", "filter", "tune", "bench", "convert", "replay", "evaluate")
 
+def commands() -> dict[str, object]:
+    """The subcommand modules by name, in their ``ORDER`` (then by name)."""
+    import pkgutil
 
-def _command(name: str):
-    return importlib.import_module(f"{__package__}.{name}")
+    here = os.path.dirname(__file__)
+    mods = [
+        importlib.import_module(f"{__package__}.{m.name}")
+        for m in pkgutil.iter_modules([here])
+        if not m.name.startswith("_")
+    ]
+    mods.sort(key=lambda m: (getattr(m, "ORDER", 100), m.__name__))
+    return {m.__name__.rsplit(".", 1)[1]: m for m in mods}
 
 
 def build_parser():
@@ -26,8 +35,7 @@ def build_parser():
         description="jaxslam: EKF-SLAM and FastSLAM, Monte Carlo studies, log replay, tuning.",
     )
     sub = p.add_subparsers(dest="command", required=True)
-    for name in COMMANDS:
-        cmd = _command(name)
+    for name, cmd in commands().items():
         sp = sub.add_parser(name, help=cmd.HELP, description=getattr(cmd, "DESCRIPTION", None))
         cmd.add_arguments(sp)
         sp.set_defaults(func=cmd.run, outputs=cmd.OUTPUTS)

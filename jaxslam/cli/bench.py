@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from . import _options as o
 
+ORDER = 5
 HELP = "benchmark: Monte Carlo throughput, compile time, capacity scaling, roofline"
 DESCRIPTION = (
     "Timings of this machine, measured side by side in one process (the numpy comparison is "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+ORDER = 6
 HELP = "convert a dataset to the generic log format"
 OUTPUTS = [("out", "dir", "--out")]
 

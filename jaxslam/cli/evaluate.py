@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from . import _options as o
 
+ORDER = 8
 HELP = "evaluate a replay's estimates against a log's ground truth and landmarks"
 DESCRIPTION = (
     "Reads RUN/estimates.npz and RUN/map.csv (as `jaxslam replay` writes them) and the log's "

@@ -6,6 +6,7 @@ import sys
 
 from . import _options as o
 
+ORDER = 3
 HELP = "run a SLAM filter over measurements in an .npz"
 OUTPUTS = [("out", "file", "--out")]
 

@@ -9,6 +9,7 @@ import sys
 from . import _options as o
 from ._exit import EXIT_FAILED, EXIT_OK
 
+ORDER = 1
 HELP = "Monte Carlo consistency study (the main job)"
 OUTPUTS = [("out", "dir", "--out"), ("checkpoint", "dir", "--checkpoint")]
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from . import _options as o
 
+ORDER = 7
 HELP = "replay a log folder with a SLAM filter"
 OUTPUTS = [("out", "dir", "--out")]
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from . import _options as o
 
+ORDER = 2
 HELP = "simulate one run to an .npz"
 OUTPUTS = [("out", "file", "--out"), ("log", "dir", "--log")]
 

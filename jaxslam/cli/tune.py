@@ -8,6 +8,7 @@ import time
 from . import _options as o
 from ._exit import EXIT_FAILED, EXIT_OK
 
+ORDER = 4
 HELP = "fit noise (and model) parameters by gradient, on simulated runs or a log"
 DESCRIPTION = (
     "Without LOG: simulate runs of a scenario and fit from a wrong start. With LOG (a log "

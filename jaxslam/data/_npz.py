@@ -39,7 +39,7 @@ def load_measurements_npz(path: str):
     array in the file (``t``, ``start_pose``, ... where present)."""
     import jax.numpy as jnp
 
-    from ..sim import Measurements
+    from .._measurements import Measurements
 
     if not os.path.lexists(path):
         raise FileNotFoundError(f"{path}: no such file")

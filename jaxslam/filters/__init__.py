@@ -43,3 +43,4 @@ from ._registry import (
     register_filter as register_filter,
     resampler_names as resampler_names,
 )
+from ._resampling import RESAMPLERS as RESAMPLERS, register_resampler as register_resampler

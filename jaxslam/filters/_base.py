@@ -8,9 +8,9 @@ import equinox as eqx
 import jax
 from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
+from .._measurements import Measurements
 from .._solution import RESULTS
-from ..models import NoiseParams
-from ..sim import Measurements
+from ..models import AbstractMotionModel, AbstractObservationModel, NoiseParams
 
 RUN_AXIS = "runs"
 """The axis name of independent runs under ``vmap`` (``jax.vmap(..., axis_name=RUN_AXIS)``):
@@ -29,13 +29,30 @@ def batch_max(x: Array) -> Array:
 
 
 class AbstractFilter(eqx.Module):
-    """A recursive Bayesian SLAM filter (SLAM_REFERENCE §1): a time update and a measurement
-    update of the joint posterior over pose and map, held in a filter-specific state pytree.
+    """A recursive Bayesian SLAM filter: the time update and the measurement update of the
+    joint posterior over pose and map (the tutorial's eqs. 4-5), held in a filter-specific
+    state pytree.
 
     A filter is three pure functions plus two read-outs. `jaxslam.run_filter` drives any filter
     over a `Measurements` pytree with one ``lax.scan``; the kernels are plain (not jitted) so
     users can compose them.
+
+    What the driver, `jaxslam.montecarlo` and the replay read, besides the methods:
+
+    - `motion`, `sensor`: the models (the sensor's ``obs_dim`` is the width of
+      ``Measurements.z``); `capacity`: the number of landmark slots (static);
+    - the info pytree `update` returns carries ``nis`` ``(M,)``, ``assoc`` ``(M,)`` (a slot,
+      or `NEW`, `DISCARDED`, `INVALID`, `DROPPED`), ``expected`` ``(M,)`` (the decision the
+      true ids imply) and ``loglik`` ``()``; the state carries ``dropped`` (new landmarks
+      refused for lack of capacity).
+
+    The optional hooks below (leading blocks, reverse-mode kernels) have defaults that
+    switch them off.
     """
+
+    motion: eqx.AbstractVar[AbstractMotionModel]
+    sensor: eqx.AbstractVar[AbstractObservationModel]
+    capacity: eqx.AbstractVar[int]
 
     @abc.abstractmethod
     def init(

@@ -15,9 +15,9 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, PRNGKeyArray, PyTree
 
+from .._measurements import Measurements
 from .._solution import RESULTS
 from ..models import NoiseParams
-from ..sim import Measurements
 from ._base import AbstractFilter, batch_max
 
 
@@ -52,15 +52,16 @@ class Trace(eqx.Module):
 def check_measurements(filt: AbstractFilter, data: Measurements) -> None:
     """Eager shape checks with messages that name the problem."""
     if not isinstance(data, Measurements):
+        hint = " (pass its .measurements)" if hasattr(data, "measurements") else ""
         raise TypeError(
-            f"run_filter: `data` must be a jaxslam.Measurements, got {type(data).__name__}"
+            f"run_filter: `data` must be a jaxslam.Measurements, got {type(data).__name__}{hint}"
         )
     c = data.controls.shape
     if len(c) != 3:
         raise ValueError(f"run_filter: controls must have shape (K, S, c), got {c}")
     K, S, cd = c
-    motion = getattr(filt, "motion", None)
-    if motion is not None and cd != motion.control_dim:
+    motion = filt.motion
+    if cd != motion.control_dim:
         raise ValueError(
             f"run_filter: controls have {cd} components but {type(motion).__name__} takes "
             f"{motion.control_dim}"
@@ -70,9 +71,9 @@ def check_measurements(filt: AbstractFilter, data: Measurements) -> None:
         got = getattr(data, name).shape
         if got != shape:
             raise ValueError(f"run_filter: `{name}` must have shape {shape}, got {got}")
-    zs = data.z.shape
-    if len(zs) != 3 or zs[0] != K or zs[2] != 2:
-        raise ValueError(f"run_filter: `z` must have shape (K={K}, M, 2), got {zs}")
+    zs, d = data.z.shape, filt.sensor.obs_dim
+    if len(zs) != 3 or zs[0] != K or zs[2] != d:
+        raise ValueError(f"run_filter: `z` must have shape (K={K}, M, {d}), got {zs}")
     for name in ("valid", "ids"):
         got = getattr(data, name).shape
         if got != zs[:2]:
@@ -109,11 +110,9 @@ def check_memory(filt: AbstractFilter, state_shape: PyTree) -> None:
     )
     limit = memory_limit()
     if limit is not None and need > limit:
-        cap = getattr(filt, "capacity", None)
         raise ValueError(
-            f"run_filter: {type(filt).__name__}"
-            + (f" with capacity {cap}" if cap is not None else "")
-            + f" needs {need / 2**30:.3g} GiB for its state alone, more than the "
+            f"run_filter: {type(filt).__name__} with capacity {filt.capacity}"
+            f" needs {need / 2**30:.3g} GiB for its state alone, more than the "
             f"{limit / 2**30:.3g} GiB of memory here: lower the landmark capacity"
         )
 

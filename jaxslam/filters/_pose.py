@@ -16,10 +16,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._measurements import Measurements
 from .._misc import symmetrize
 from .._xla import METRICS_COMPILER_OPTIONS
 from ..models import AbstractMotionModel, NoiseParams
-from ..sim import Measurements
 
 
 def propagate_pose(

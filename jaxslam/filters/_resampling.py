@@ -1,4 +1,4 @@
-"""Particle resampling with static shapes (SLAM_REFERENCE §3, step 3).
+"""Particle resampling with static shapes (FastSLAM's resampling step, Montemerlo et al. 2002).
 
 Every scheme maps ``(key, log_weights (P,))`` to ``ancestors (P,) int32``: particle ``k`` of the
 new set is a copy of particle ``ancestors[k]`` of the old one. The log-weights need not be
@@ -97,7 +97,19 @@ RESAMPLERS = {
     "multinomial": multinomial,
     "residual": residual,
 }
-"""The resampling schemes by name (the `FastSLAM` ``resample`` option)."""
+"""The resampling schemes by name (the `FastSLAM` ``resample`` option, the CLI's
+``--resample`` choices); add one with `register_resampler`."""
+
+
+def register_resampler(name: str, scheme) -> None:
+    """Make `scheme` ``(key, log_weights (P,)) -> ancestors (P,) int32`` (static shapes,
+    unbiased: particle ``i`` is copied ``P w_i`` times in expectation) available as
+    ``FastSLAM(resample=name)`` and ``--resample name``."""
+    if name in RESAMPLERS:
+        raise ValueError(f"a resampler named {name!r} is already registered")
+    if not callable(scheme):
+        raise TypeError(f"register_resampler: {name!r} must be a callable, got {scheme!r}")
+    RESAMPLERS[name] = scheme
 
 
 def offspring_counts(ancestors: Int[Array, " P"], num_particles: int) -> Int[Array, " P"]:

@@ -1,8 +1,8 @@
 """The reference simulator."""
 
+from .._measurements import Measurements as Measurements
 from ._scenario import DEFAULTS as DEFAULTS, Scenario as Scenario
 from ._simulate import (
-    Measurements as Measurements,
     SimData as SimData,
     Truth as Truth,
     simulate as simulate,

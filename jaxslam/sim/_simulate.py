@@ -6,34 +6,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from .._measurements import Measurements
 from .._misc import wrap_angle
 from ..models import NoiseParams
 from ._scenario import Scenario
-
-
-class Measurements(eqx.Module):
-    """What a filter sees, one row per observation epoch (leading axis ``K``).
-
-    - `controls` ``(K, S, c)``: the noisy controls of the ``S`` steps before each epoch;
-    - `dt` ``(K, S)``: the length of each of those steps (s);
-    - `z` ``(K, M, 2)``: range-bearing observations in ``M`` padded slots;
-    - `valid` ``(K, M)``: which slots hold an observation;
-    - `ids` ``(K, M)``: true landmark id of each observation (``-1`` where unknown or invalid);
-    - `heading` ``(K,)``: a heading measurement (used only with the known-heading sensor).
-    """
-
-    controls: Float[Array, "*K S c"]
-    dt: Float[Array, "*K S"]
-    z: Float[Array, "*K M 2"]
-    valid: Bool[Array, "*K M"]
-    ids: Int[Array, "*K M"]
-    heading: Float[Array, "*K"]
-
-    @property
-    def num_epochs(self) -> int:
-        return int(self.z.shape[-3])
 
 
 class Truth(eqx.Module):
