@@ -47,6 +47,8 @@ from .models import (
     Bicycle as Bicycle,
     NoiseParams as NoiseParams,
     RangeBearing as RangeBearing,
+    RangeBias as RangeBias,
+    SteeringBias as SteeringBias,
     Unicycle as Unicycle,
 )
 from .montecarlo import MonteCarloResult as MonteCarloResult, montecarlo as montecarlo
@@ -60,8 +62,6 @@ from .sim import (
 from .tuning import (
     FitResult as FitResult,
     ModelParams as ModelParams,
-    RangeBias as RangeBias,
-    SteeringBias as SteeringBias,
     fit as fit,
     innovation_nll as innovation_nll,
 )

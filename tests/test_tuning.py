@@ -125,7 +125,7 @@ def test_bias_wrappers_are_the_data_conventions(problem):
     f, _ = jt.ModelParams.from_filter(filt, scn.noise(), steering_bias=0.02, range_bias=0.3).apply(
         filt
     )
-    assert isinstance(f.motion, jt.SteeringBias) and isinstance(f.sensor, jt.RangeBias)
+    assert isinstance(f.motion, js.SteeringBias) and isinstance(f.sensor, js.RangeBias)
     pose, u, dt = jnp.array([1.0, 2.0, 0.3]), jnp.array([3.0, 0.1]), jnp.asarray(0.025)
     ub = u.at[1].add(0.02)
     np.testing.assert_allclose(f.motion(pose, ub, dt), filt.motion(pose, u, dt), atol=1e-14)
@@ -139,7 +139,7 @@ def test_bias_wrappers_are_the_data_conventions(problem):
     for A, B in zip(f.sensor.inverse_jacobians(pose, zb), filt.sensor.inverse_jacobians(pose, z)):
         np.testing.assert_allclose(A, B, atol=1e-12)
     with pytest.raises(ValueError, match="2 controls"):
-        jt.SteeringBias(NotBicycle())
+        js.SteeringBias(NotBicycle())
 
 
 class NotBicycle(js.AbstractMotionModel):

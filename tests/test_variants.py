@@ -20,9 +20,9 @@ import pytest
 from linear_models import Relative, Translate, linear_problem
 
 import jaxslam as js
+from jaxslam.models import SteeringBias
 from jaxslam.models._acfr import WhiteControlNoise
 from jaxslam.models._base import step_trajectory
-from jaxslam.models._bias import SteeringBias
 
 DT = 0.025
 LANDMARKS = np.array([[10.0, 5.0], [15.0, -8.0], [-5.0, 12.0], [20.0, 10.0], [3.0, -14.0]])

@@ -32,7 +32,6 @@ that of the filter with the associations it chose; it is exact wherever a small 
 parameters does not flip a decision).
 """
 
-from ..models._bias import RangeBias as RangeBias, SteeringBias as SteeringBias
 from ._fit import FitResult as FitResult, fit as fit
 from ._losses import (
     LOSSES as LOSSES,
