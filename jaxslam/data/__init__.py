@@ -11,4 +11,8 @@ from ._log import (
 from ._log_config import LogConfig as LogConfig, read_log_config as read_log_config
 from ._simlog import simulation_log as simulation_log
 from ._victoria import victoria_park_log as victoria_park_log
-from ._webmap import load_scenario as load_scenario, load_webmap as load_webmap
+from ._webmap import (
+    load_scenario as load_scenario,
+    load_webmap as load_webmap,
+    scenario_from_options as scenario_from_options,
+)

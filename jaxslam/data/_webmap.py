@@ -1,3 +1,6 @@
+"""Scenarios from files: landmark and waypoint CSVs, the reference example map, a study's
+scenario options."""
+
 from __future__ import annotations
 
 import os
@@ -19,3 +22,33 @@ def load_webmap(folder: str | os.PathLike, **params) -> Scenario:
     return load_scenario(
         os.path.join(folder, "landmarks.csv"), os.path.join(folder, "waypoints.csv"), **params
     )
+
+
+def scenario_from_options(
+    *,
+    landmarks: str | os.PathLike | None = None,
+    waypoints: str | os.PathLike | None = None,
+    config: str | os.PathLike | None = None,
+    loops: int | None = None,
+) -> Scenario:
+    """The scenario a study's scenario options name: the embedded loop
+    (`jaxslam.scenarios.loop`), a JSON object of parameters over it (`config`, a path; it may
+    give its own ``landmarks`` and ``waypoints``), or the `landmarks` and `waypoints` CSV files
+    (with `config`'s parameters); `loops` repeats the waypoint list."""
+    from .. import scenarios
+    from .._text import read_json_object
+
+    overrides = dict(read_json_object(config)) if config else {}
+    if loops is not None:
+        overrides["loops"] = loops
+    if (landmarks is None) != (waypoints is None):
+        raise ValueError("scenario_from_options: landmarks and waypoints go together")
+    if landmarks:
+        if "landmarks" in overrides or "waypoints" in overrides:
+            raise ValueError(
+                "scenario_from_options: landmarks/waypoints given both in the config and as CSV"
+            )
+        return load_scenario(landmarks, waypoints, **overrides)
+    if "landmarks" in overrides or "waypoints" in overrides:
+        return Scenario.from_dict({**scenarios.loop().config, **overrides})
+    return scenarios.loop(**overrides)

@@ -262,7 +262,9 @@ class EKFSLAM(AbstractFilter):
     a few rows and columns at a time in place and kept symmetric, so that the update's product
     with it is the one full pass. The values are the same, derivatives too (to rounding); there
     is no forward mode (``jax.jvp`` of such a run fails: forward mode needs no
-    rematerialisation, run it with ``checkpoint_every=None``).
+    rematerialisation, run it with ``checkpoint_every=None``). With
+    ``reverse_mode="autodiff"`` such a run keeps the plain kernels and JAX differentiates
+    them: the reference the rules are checked and timed against.
     """
 
     motion: AbstractMotionModel
@@ -280,6 +282,7 @@ class EKFSLAM(AbstractFilter):
     truth: IdealTruth | None
     blocks: tuple[int, ...] = eqx.field(static=True)
     reverse_kernels: bool = eqx.field(static=True)
+    reverse_mode: Literal["rules", "autodiff"] = eqx.field(static=True)
 
     def __init__(
         self,
@@ -299,6 +302,7 @@ class EKFSLAM(AbstractFilter):
         truth: IdealTruth | None = None,
         blocks: int | Sequence[int] | Literal["auto"] = (),
         reverse_kernels: bool = False,
+        reverse_mode: Literal["rules", "autodiff"] = "rules",
     ):
         """**Arguments:**
 
@@ -329,12 +333,15 @@ class EKFSLAM(AbstractFilter):
           reverse-mode rules (`jaxslam.filters._symcov`; the same values, no forward mode).
           `run_filter` turns them on for a run set up for reverse mode
           (``checkpoint_every=c``), see "Reverse mode" above.
+        - `reverse_mode`: what such a run differentiates: ``"rules"`` (default: it turns
+          `reverse_kernels` on) or ``"autodiff"`` (it keeps the plain kernels).
         """
         if int(capacity) != capacity or capacity < 1:
             raise ValueError(f"EKFSLAM: capacity must be a positive integer, got {capacity!r}")
         _check_choice("association", association, ("nn", "known", "jcbb"))
         _check_choice("update_mode", update_mode, ("batch", "sequential"))
         _check_choice("form", form, ("cholesky", "joseph"))
+        _check_choice("reverse_mode", reverse_mode, ("rules", "autodiff"))
         if not 0 <= gate_accept <= gate_new:
             raise ValueError(
                 f"EKFSLAM: need 0 <= gate_accept <= gate_new, got {gate_accept}, {gate_new}"
@@ -371,6 +378,7 @@ class EKFSLAM(AbstractFilter):
         self.truth = truth
         self.blocks = _check_blocks(blocks, self.capacity)
         self.reverse_kernels = bool(reverse_kernels)
+        self.reverse_mode = reverse_mode
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, capacity: int | None = None, **kwargs) -> EKFSLAM:
@@ -529,6 +537,8 @@ class EKFSLAM(AbstractFilter):
 
     # -- reverse mode (see the class docstring) ----------------------------------------------
     def for_reverse_mode(self):
+        if self.reverse_mode == "autodiff":
+            return self
         return dataclasses.replace(self, reverse_kernels=True)
 
     def exposed(self, state):

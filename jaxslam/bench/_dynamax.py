@@ -1,35 +1,9 @@
-"""Benchmarks behind ``jaxslam bench``: throughput, compile time, working set and the memory
-roofline of EKF-SLAM, measured side by side in one process (timing lives here and in
-``experiments/``, never in tests).
-
-```python
-import jax
-jax.config.update("jax_enable_x64", True)
-from jaxslam import bench, scenarios
-
-rows = bench.montecarlo_rates(scenarios.loop(), runs=[1, 100])
-cold_warm = bench.fresh_process_compile(runs=10)  # jaxslam montecarlo in two new processes
-row = bench.capacity_row(scenarios.loop(), capacity=100, runs=100, epochs=50)
-cost = bench.gradient_cost(scenarios.loop(), runs=10)  # gradient vs forward, time and memory
-print("\n".join(bench.gradient_table(cost)))
-rows = bench.dynamax_rates(scenarios.loop(), runs=[1, 100])  # needs jaxslam[bench]
-```
-
-The plain-numpy comparison (a per-run loop of the same filter) needs the repository's
-independent numpy reference and is in ``experiments/bench_montecarlo.py``. The comparison
-with dynamax's generic EKF (`dynamax_rates`, `KnownMapEKF`) needs the benchmark-only extra
-``pip install 'jaxslam[bench]'``; dynamax is imported on first use only.
-"""
+"""dynamax's generic EKF and jaxslam's `EKFSLAM` on the same problem (`KnownMapEKF`), timed side
+by side (`dynamax_rates`). dynamax is a benchmark-only extra, imported on first use."""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import json
-import os
-import subprocess
-import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -39,336 +13,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
-import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._misc import wrap_angle
-from ._xla import filter_compiler_options
-from .filters import EKFSLAM, EKFState, SaveAt, run_filter
-from .models import AbstractMotionModel, NoiseParams
-from .montecarlo import default_chunk_size, montecarlo
-from .sim import Measurements, Scenario, simulate, simulate_epoch
-
-__all__ = [
-    "GRADIENT_MODES",
-    "KnownMapEKF",
-    "capacity_row",
-    "dynamax_rates",
-    "gradient_cost",
-    "gradient_table",
-    "montecarlo_rates",
-    "pass_bandwidth",
-]
-
-
-def _best_of(fn, *args, repeat: int = 3) -> float:
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def _run_sharding(runs: int, devices: Sequence | None) -> jax.sharding.NamedSharding:
-    """The leading (run) axis split over the most of `devices` (default: all local devices)
-    that divide `runs` evenly (`jaxslam.montecarlo` instead pads a chunk to a multiple of its
-    devices)."""
-    devices = list(jax.local_devices() if devices is None else devices)
-    ndev = max(d for d in range(1, len(devices) + 1) if runs % d == 0)
-    mesh = jax.sharding.Mesh(np.asarray(devices[:ndev]), ("runs",))
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
-
-
-def pass_bandwidth(
-    shape, passes: int = 20, dtype=None, *, devices: Sequence | None = None
-) -> float:
-    """Bytes per second of a fused read-modify-write pass over an array of `shape`
-    (`passes` of them in one compiled loop, so call overhead does not count), its leading axis
-    split over `devices` as `capacity_row` splits its runs: the reference for the roofline
-    fraction."""
-    x = jax.device_put(jnp.ones(shape, dtype), _run_sharding(shape[0], devices))
-    f = jax.jit(lambda a: jax.lax.fori_loop(0, passes, lambda i, b: b * 1.0000001 + 1e-9, a))
-    t = _best_of(f, x)
-    return passes * 2 * x.size * x.dtype.itemsize / t
-
-
-def montecarlo_rates(
-    scenario: Scenario,
-    runs: list[int],
-    *,
-    association: str = "nn",
-    seed: int = 0,
-    blocks: int | tuple[int, ...] = 0,
-) -> list[dict[str, Any]]:
-    """Run-epochs per second of the main job (`jaxslam.montecarlo`: simulation, EKF-SLAM and
-    metrics) at each number of runs, with its first-call compile time; `blocks`: the EKF's
-    leading blocks (`EKFSLAM`)."""
-    filt = EKFSLAM.from_scenario(scenario, association=association, blocks=blocks)
-    out = []
-    for r in runs:
-        res = montecarlo(filt, scenario.noise(), scenario, runs=r, key=jr.key(seed))
-        out.append(
-            {
-                "runs": r,
-                "epochs": scenario.num_epochs,
-                "capacity": filt.capacity,
-                "blocks": list(filt.blocks),
-                "compile_seconds": res.compile_seconds,
-                "run_seconds": res.run_seconds,
-                "run_epochs_per_second": r * scenario.num_epochs / res.run_seconds,
-            }
-        )
-    return out
-
-
-# `gradient_cost`'s modes: the `checkpoint_every` each differentiates with (a function of K)
-# and whether the EKF's hand-written reverse rules run (False: JAX's autodiff of its plain
-# kernels, the comparison for the rules).
-GRADIENT_MODES = {
-    "reverse, remat": (lambda K: _segments(K, 1), True),
-    "reverse, remat, autodiff": (lambda K: _segments(K, 1), False),
-    "reverse, nested remat": (lambda K: _segments(K, 2), True),
-    "reverse, no remat": (lambda K: K, True),
-    "reverse, no remat, autodiff": (lambda K: None, False),
-}
-_GRADIENT_REFERENCES = ("reverse, no remat, autodiff", "reverse, remat, autodiff")
-
-
-def _segments(K, levels):
-    from .tuning import default_checkpoint
-
-    return default_checkpoint(K, levels=levels)
-
-
-def gradient_cost(
-    scenario: Scenario,
-    runs: int = 10,
-    modes: Sequence[str] = ("reverse, remat", "reverse, nested remat"),
-    *,
-    association: str = "known",
-    repeats: int = 3,
-    compiler_options: dict[str, Any] | None = None,
-    seed: int = 0,
-) -> dict[str, dict[str, Any]]:
-    """Time and peak memory of one gradient of the innovation NLL (`jaxslam.tuning.
-    innovation_nll`, w.r.t. all seven `ModelParams` leaves, ``jax.value_and_grad``) against one
-    forward pass of the same study (`runs` simulated runs of `scenario`, EKF-SLAM), for each of
-    `modes` (`GRADIENT_MODES`). Each is compiled once (default options:
-    `filter_compiler_options`, as `jaxslam.tuning.fit` compiles), then timed best of `repeats`,
-    interleaved. Memory: XLA's buffer assignment for the compiled call (arguments + outputs +
-    temporaries), the peak the computation itself needs. Every gradient is compared with the
-    first autodiff mode present (else the first mode): `reference`, ``max_relative_difference``.
-
-    **Returns:** ``{mode: row}`` with ``"forward"`` first; each row has `compile_seconds`,
-    `seconds` (best), `peak_bytes`, `temp_bytes`, `argument_bytes`, `time_ratio` and
-    `memory_ratio` (against the forward), `checkpoint_every`.
-    """
-    import jax.flatten_util
-
-    from . import tuning as jt
-
-    unknown = sorted(set(modes) - set(GRADIENT_MODES) - {"forward"})
-    if unknown:
-        raise ValueError(
-            f"gradient_cost: unknown modes {unknown}; choose from {list(GRADIENT_MODES)}"
-        )
-    filt = EKFSLAM.from_scenario(scenario, association=association)
-    plain = _PlainKernels(
-        **{f.name: getattr(filt, f.name) for f in dataclasses.fields(filt) if f.init}
-    )
-    data = jt.simulate_runs(jr.key(seed), scenario, runs, steering_bias=0.01)
-    x0, unravel = jax.flatten_util.ravel_pytree(jt.ModelParams.from_filter(filt, scenario.noise()))
-    K = scenario.num_epochs
-    options = filter_compiler_options() if compiler_options is None else compiler_options
-
-    def nll(f, ce):
-        return lambda x, d: jt.innovation_nll(f, unravel(x), d, checkpoint_every=ce)
-
-    c = _segments(K, 1)  # the forward pass of the same call as the default gradient's
-    fns = {"forward": (jax.jit(nll(filt, c)), c)}
-    for m in (m for m in modes if m != "forward"):
-        ce, rules = GRADIENT_MODES[m][0](K), GRADIENT_MODES[m][1]
-        fns[m] = (jax.jit(jax.value_and_grad(nll(filt if rules else plain, ce))), ce)
-    rows, compiled = {}, {}
-    for m, (fn, ce) in fns.items():
-        t0 = time.perf_counter()
-        compiled[m] = fn.lower(x0, data).compile(compiler_options=options)
-        ma = compiled[m].memory_analysis()
-        jax.block_until_ready(compiled[m](x0, data))  # warm up
-        rows[m] = {
-            "checkpoint_every": list(ce) if isinstance(ce, tuple) else ce,
-            "compile_seconds": time.perf_counter() - t0,
-            "peak_bytes": int(
-                ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
-            ),
-            "temp_bytes": int(ma.temp_size_in_bytes),
-            "argument_bytes": int(ma.argument_size_in_bytes),
-            "seconds": float("inf"),
-        }
-    for _ in range(repeats):
-        for m, fn in compiled.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(x0, data))
-            rows[m]["seconds"] = min(rows[m]["seconds"], time.perf_counter() - t0)
-    base = rows["forward"]
-    for r in rows.values():
-        r["time_ratio"] = r["seconds"] / base["seconds"]
-        r["memory_ratio"] = r["peak_bytes"] / base["peak_bytes"]
-    grads = {m: jax.tree.leaves(fn(x0, data)[1]) for m, fn in compiled.items() if m != "forward"}
-    if grads:
-        ref = next(m for m in (*_GRADIENT_REFERENCES, *grads) if m in grads)
-        for m, g in grads.items():
-            rows[m]["finite"] = all(bool(np.all(np.isfinite(a))) for a in g)
-            if m != ref:
-                rows[m]["reference"] = ref
-                rows[m]["max_relative_difference"] = max(
-                    float(np.max(np.abs(a - b) / np.abs(b))) for a, b in zip(g, grads[ref])
-                )
-    return rows
-
-
-def gradient_table(rows: dict[str, dict[str, Any]]) -> list[str]:
-    """`gradient_cost`'s rows as the lines of a table (with the gradients' agreement)."""
-    lines = [
-        f"{'mode':<28} {'compile s':>9} {'run s':>8} {'x':>6} {'XLA peak MiB':>12} {'x':>6} "
-        f"{'temp MiB':>8}"
-    ]
-    for name, r in rows.items():
-        lines.append(
-            f"{name:<28} {r['compile_seconds']:>9.2f} {r['seconds']:>8.3f} "
-            f"{r['time_ratio']:>6.2f} {r['peak_bytes'] / 2**20:>12.1f} {r['memory_ratio']:>6.2f} "
-            f"{r['temp_bytes'] / 2**20:>8.1f}"
-        )
-    for name, r in rows.items():
-        if "reference" in r:
-            lines.append(
-                f"  {name} against {r['reference']}: gradients agree to "
-                f"{r['max_relative_difference']:.1e} relative (finite: {r['finite']})"
-            )
-    return lines
-
-
-class _PlainKernels(EKFSLAM):
-    """`EKFSLAM` that keeps its plain kernels in a run set up for reverse mode (JAX's autodiff
-    of them, the comparison for the hand-written reverse rules)."""
-
-    def for_reverse_mode(self):
-        return self
-
-
-def fresh_process_compile(runs: int, cli_args: Sequence[str] = ()) -> dict[str, float]:
-    """First-call compile time of the main job in a new process (``jaxslam montecarlo --runs
-    runs *cli_args``), once with an empty persistent compilation cache and once more with the
-    cache that run filled: what a user waits for on a machine's first run, and on every later
-    run of the same study (the warm figure is the tracing and lowering that the cache cannot
-    skip). Each is a subprocess with its own throwaway cache; ``*_compile_seconds`` come from
-    its ``summary.json``."""
-    out = {"runs": runs}
-    with tempfile.TemporaryDirectory(prefix="jaxslam-bench-") as tmp:
-        for name in ("empty_cache", "warm_cache"):
-            folder = os.path.join(tmp, name)
-            cmd = [sys.executable, "-m", "jaxslam", "montecarlo", "--runs", str(runs), "--quiet"]
-            cmd += ["--out", folder, "--compile-cache", os.path.join(tmp, "cache"), *cli_args]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise RuntimeError(
-                    f"bench: {' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}"
-                )
-            with open(os.path.join(folder, "summary.json")) as f:
-                out[f"{name}_compile_seconds"] = json.load(f)["compile_seconds"]
-    return out
-
-
-def capacity_row(
-    scenario: Scenario,
-    capacity: int,
-    runs: int,
-    epochs: int,
-    *,
-    devices: Sequence | None = None,
-    group: int | None = None,
-) -> dict[str, Any]:
-    """One configuration of the capacity-scaling study: `run_filter` (NN association) over
-    the first `epochs` epochs of `runs` simulated runs with `capacity` landmark slots, in one
-    compiled call. The runs are split over `devices` (default: all local devices; as many of
-    them as divide `runs`), and each device filters its share in groups of `group` vmapped
-    runs one after another (default: the group `jaxslam.montecarlo` gives a device, whose
-    covariances stay in cache; ``group=runs`` is one vmapped batch). The rate counts the
-    `runs` only, though a device's share is padded to whole groups.
-
-    Returns the rate, the compile time, the runs' mean final pose and number of mapped
-    landmarks (which do not depend on the grouping), XLA's memory analysis of the compiled call
-    (arguments + outputs + temporaries, of all devices) and the roofline fraction: an epoch's
-    batch update reads and writes the covariance once (``2 n^2`` elements), against
-    `pass_bandwidth` over an array of the runs' covariances on the same devices."""
-    ekf = EKFSLAM.from_scenario(scenario, capacity=capacity, association="nn")
-    noise = scenario.noise()
-    keys = jr.split(jr.key(0), runs)
-    data = jax.vmap(simulate, (0, None))(keys, scenario)
-    if group is not None and (int(group) != group or group < 1):
-        raise ValueError(f"capacity_row: group must be a positive integer, got {group!r}")
-    sharding = _run_sharding(runs, devices)
-    ndev = sharding.mesh.size
-    share = runs // ndev
-    if group is None:
-        group = max(1, default_chunk_size(ekf, noise, scenario) // ndev)
-    groups = -(-share // min(group, share))
-    group = -(-share // groups)  # balanced; a device's share padded with copies of run 0
-    pad = ndev * groups * group - runs
-    meas = jax.tree.map(lambda a: a[:, :epochs], data.measurements)
-    meas = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, 0)]), meas)
-    meas = jax.device_put(meas, sharding)
-
-    def run(m):
-        tr = run_filter(ekf, noise, m, saveat=SaveAt(pose=True, info=False), throw=False)
-        return tr.pose, tr.final_state.active.sum()
-
-    spec = jax.sharding.PartitionSpec("runs")
-    fn = jax.shard_map(
-        lambda m: jax.lax.map(run, m, batch_size=group),
-        mesh=sharding.mesh,
-        in_specs=spec,
-        out_specs=spec,
-        check_vma=False,  # the filter's scans start from run-invariant constants
-    )
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(meas).compile(compiler_options=filter_compiler_options())
-    compile_s = time.perf_counter() - t0
-    mem = compiled.memory_analysis()  # of one device's program
-    peak = None
-    if mem is not None:
-        per_device = mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
-        peak = int(ndev * per_device)
-    t = _best_of(compiled, meas, repeat=2)
-    pose, mapped = jax.tree.map(lambda a: np.asarray(a)[:runs], compiled(meas))
-    n = 3 + 2 * capacity
-    rate = runs * epochs / t
-    itemsize = meas.controls.dtype.itemsize
-    bw = pass_bandwidth((runs, n, n), dtype=meas.controls.dtype, devices=sharding.mesh.devices.flat)
-    achieved = 2 * itemsize * n * n * rate
-    return {
-        "capacity": capacity,
-        "state_dim": n,
-        "runs": runs,
-        "devices": ndev,
-        "group": group,
-        "padded_runs": pad,
-        "final_pose_mean": pose[:, -1].mean(axis=0).tolist(),  # a check of what was computed
-        "landmarks_mapped_mean": float(mapped.mean()),
-        "epochs": epochs,
-        "compile_seconds": compile_s,
-        "seconds": t,
-        "run_epochs_per_second": rate,
-        "xla_peak_bytes": peak,
-        "covariance_bytes_per_second": achieved,
-        "pass_bandwidth_bytes_per_second": bw,
-        "roofline_fraction": achieved / bw,
-    }
-
-
-# -- dynamax's generic EKF on the same problem ---------------------------------------------------
+from .._misc import wrap_angle
+from .._xla import filter_compiler_options
+from ..filters import EKFSLAM, AbstractFilter, EKFState, SaveAt, run_filter
+from ..models import AbstractMotionModel, NoiseParams, RangeBearing
+from ..sim import Measurements, Scenario, simulate_epoch
+from ._timing import _best_of
 
 _DYNAMAX_HINT = (
     "the dynamax comparison needs dynamax, a benchmark-only extra: pip install 'jaxslam[bench]'"
@@ -409,6 +61,59 @@ def _psd_sqrt(A):
     return V * jnp.sqrt(jnp.clip(lam, 0.0))
 
 
+class _KnownMapStart(AbstractFilter):
+    """An `EKFSLAM` whose initial state already holds the whole map (every slot active,
+    landmark ``j`` at its true position with covariance ``landmark_std**2 I``): the known-map
+    problem of `KnownMapEKF` for `run_filter`. Everything but `init` is the EKF's."""
+
+    ekf: EKFSLAM
+    landmarks: Float[Array, "N 2"]
+    landmark_std: float = eqx.field(static=True)
+    motion: AbstractMotionModel  # the EKF's (the filter contract's fields)
+    sensor: RangeBearing
+    capacity: int = eqx.field(static=True)
+
+    def __init__(self, ekf: EKFSLAM, landmarks: Float[Array, "N 2"], landmark_std: float):
+        self.ekf, self.landmarks, self.landmark_std = ekf, landmarks, float(landmark_std)
+        self.motion, self.sensor, self.capacity = ekf.motion, ekf.sensor, ekf.capacity
+
+    def init(self, params, pose, pose_cov, *, key=None):
+        state = self.ekf.init(params, pose, pose_cov)
+        N = self.ekf.capacity
+        var = jnp.asarray(self.landmark_std**2, state.cov.dtype)
+        mean = state.mean.at[3:].set(self.landmarks.reshape(-1))
+        cov = state.cov.at[3:, 3:].set(var * jnp.eye(2 * N, dtype=state.cov.dtype))
+        return eqx.tree_at(
+            lambda s: (s.mean, s.cov, s.active, s.slot_id),
+            state,
+            (mean, cov, jnp.ones(N, bool), jnp.arange(N, dtype=jnp.int32)),
+        )
+
+    def check_data(self, data):
+        self.ekf.check_data(data)
+
+    def predict(self, state, params, controls, dt, *, key=None):
+        return self.ekf.predict(state, params, controls, dt, key=key)
+
+    def update(self, state, params, meas, *, key=None):
+        return self.ekf.update(state, params, meas, key=key)
+
+    def pose_estimate(self, state):
+        return self.ekf.pose_estimate(state)
+
+    def pose_readout(self, state):
+        return self.ekf.pose_readout(state)
+
+    def map_estimate(self, state):
+        return self.ekf.map_estimate(state)
+
+    def result(self, state):
+        return self.ekf.result(state)
+
+    def exposed(self, state):
+        return self.ekf.exposed(state)
+
+
 class KnownMapEKF(eqx.Module):
     """One EKF-SLAM problem posed both to jaxslam's `EKFSLAM` and to dynamax's generic
     ``extended_kalman_filter``, so that the two compute the same posterior (the
@@ -417,7 +122,8 @@ class KnownMapEKF(eqx.Module):
     The state is fixed for the whole run: the pose (the scenario's known start, zero
     covariance) and every landmark of the map, initialised at its true position with covariance
     ``landmark_std**2 I``, so both filters carry ``n = 3 + 2N`` dimensions from the first epoch
-    on and association is known (the measurements' ids; nothing is ever augmented).
+    on and association is known (the measurements' ids; nothing is ever augmented). jaxslam
+    runs it as any filter, through `run_filter`, from that state (`jaxslam_init`).
 
     dynamax filters a model ``z_t = f(z_(t-1), u_t) + N(0, Q)``, ``y_t = h(z_t, u_t) + N(0, R)``
     with a fixed ``Q``, a fixed ``R`` and a fixed emission size. The problem is posed to it as
@@ -524,36 +230,35 @@ class KnownMapEKF(eqx.Module):
         return self.state_dim + (3 if self.noise_states else 0)
 
     # -- jaxslam ------------------------------------------------------------------------------
+    def _known_map_filter(self) -> _KnownMapStart:
+        """`filt` started from the whole map, as `run_filter` drives it."""
+        return _KnownMapStart(self.filt, self.landmarks, self.landmark_std)
+
     def jaxslam_init(self) -> EKFState:
         """`EKFSLAM.init` at the start pose, then every slot active: landmark ``j`` (true id
         ``j``) at its true position with covariance ``landmark_std**2 I``."""
-        filt = self.filt
-        N = filt.capacity
-        state = filt.init(self.noise, self.start_pose, jnp.zeros((3, 3), self.start_pose.dtype))
-        var = jnp.asarray(self.landmark_std**2, state.cov.dtype)
-        mean = state.mean.at[3:].set(self.landmarks.reshape(-1))
-        cov = state.cov.at[3:, 3:].set(var * jnp.eye(2 * N, dtype=state.cov.dtype))
-        return eqx.tree_at(
-            lambda s: (s.mean, s.cov, s.active, s.slot_id),
-            state,
-            (mean, cov, jnp.ones(N, bool), jnp.arange(N, dtype=jnp.int32)),
-        )
+        zero = jnp.zeros((3, 3), self.start_pose.dtype)
+        return self._known_map_filter().init(self.noise, self.start_pose, zero)
 
     def jaxslam_filter(self, meas: Measurements, *, states: bool = False):
-        """jaxslam's EKF (`EKFSLAM.predict` then `update`, one ``lax.scan``) over `meas`.
+        """jaxslam's EKF over `meas`: `run_filter` (`EKFSLAM.predict` then `update` each
+        epoch, one ``lax.scan``) from `jaxslam_init`.
 
         **Returns:** with `states`, the filtered means ``(K, n)`` and covariances ``(K, n, n)``;
         otherwise the summed innovation log-likelihood (a scalar, for timing).
         """
-        filt, noise = self.filt, self.noise
-
-        def body(state, m):
-            state = filt.predict(state, noise, m.controls, m.dt)
-            state, info = filt.update(state, noise, m)
-            return state, ((state.mean, state.cov) if states else None, info.loglik)
-
-        _, (out, loglik) = jax.lax.scan(body, self.jaxslam_init(), meas)
-        return out if states else jnp.sum(loglik)
+        trace = run_filter(
+            self._known_map_filter(),
+            self.noise,
+            meas,
+            init_pose=self.start_pose,
+            init_cov=jnp.zeros((3, 3), self.start_pose.dtype),
+            saveat=SaveAt(pose=False, info=not states, state=states),
+            throw=False,
+        )
+        if states:
+            return trace.states.mean, trace.states.cov
+        return jnp.sum(trace.info.loglik)
 
     # -- dynamax ------------------------------------------------------------------------------
     def _unpack(self, u):
