@@ -23,6 +23,20 @@ def test_motion_jacobians_match_autodiff(model, pose):
     np.testing.assert_allclose(Fu, Au, atol=1e-12)
 
 
+@pytest.mark.parametrize("name", list(js.models.motion_model_registry()))
+def test_every_registered_motion_model(name):
+    """Each motion model a log can name: built from its log parameters (2.5 for a required
+    one), it takes one control per control column and its Jacobians match autodiff."""
+    entry = js.models.motion_model_registry()[name]
+    model = entry.from_params({k: 2.5 if v is None else v for k, v in entry.params.items()})
+    assert isinstance(model, entry.model) and model.control_dim == len(entry.controls)
+    pose, u, dt = jnp.asarray(POSES[0]), jnp.array([2.7, 0.31]), jnp.asarray(0.025)
+    Fx, Fu = model.jacobians(pose, u, dt)
+    Ax, Au = jax.jacfwd(model.__call__, argnums=(0, 1))(pose, u, dt)
+    np.testing.assert_allclose(Fx, Ax, atol=1e-12)
+    np.testing.assert_allclose(Fu, Au, atol=1e-12)
+
+
 @pytest.mark.parametrize("pose", POSES)
 def test_motion_models_match_numpy_reference(pose):
     u = np.array([3.0, -0.2])

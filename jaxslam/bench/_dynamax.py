@@ -374,9 +374,9 @@ def _compiled_rate(fn, problem, data, repeat: int) -> tuple[float, float]:
 
 
 def _default_epochs(scenario: Scenario, runs: int, budget: int = 2_000) -> int:
-    """Epochs timed at `runs` runs: about `budget` run-epochs (dynamax does a few thousand a
-    second), at least 10, at most the scenario's. The state's size is fixed, so an epoch costs
-    the same throughout a run and a few epochs measure the rate."""
+    """Epochs timed at `runs` runs: about `budget` run-epochs (a short row for dynamax, the
+    slower of the two), at least 10, at most the scenario's. The state's size is fixed, so an
+    epoch costs the same throughout a run and a few epochs measure the rate."""
     return min(scenario.num_epochs, max(10, budget // runs))
 
 

@@ -37,6 +37,7 @@ if TYPE_CHECKING:
 
 
 def _check_times(path: str, t: np.ndarray, lines: np.ndarray, strict: bool) -> None:
+    """Refuse a time column that is not increasing (`strict`) or sorted, naming the two lines."""
     d = np.diff(t)
     bad = (d <= 0) if strict else (d < 0)
     if np.any(bad):
@@ -119,6 +120,7 @@ class Log:
 
 
 def _where(log: Log, name: str) -> str:
+    """The path of the log's file `name`, for messages (just `name` for a log built in code)."""
     return os.path.join(log.folder, name) if log.folder else name
 
 
@@ -183,6 +185,7 @@ def validate_arrays(log: Log) -> None:
 
 
 def _start_time(log: Log) -> float:
+    """The time of the initial pose: ``initial_pose.t``, else the first control or scan."""
     if log.config.initial_time is not None:
         return float(log.config.initial_time)
     first = float(log.obs_t[0])
