@@ -12,7 +12,7 @@ compiled once, then the best of `--repeats`, interleaved):
   pose and covariance after every control step;
 - ``evaluation``: `jaxslam.evaluation.evaluate_log` (ATE, RPE, map error, NEES; where the log
   has ground truth and landmarks);
-- ``replay wall``: `jaxslam.replay.replay_job` without plots, compilation included (JAX's
+- ``replay wall``: `jaxslam.jobs.replay.replay_job` without plots, compilation included (JAX's
   caches cleared before each: a first call of the command, less its imports); the full rate's
   and the evaluation's first calls, compilation included, are part of it.
 
@@ -36,7 +36,8 @@ import jax.random as jr  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxslam as js  # noqa: E402
-from jaxslam import evaluation as E, replay  # noqa: E402
+from jaxslam import evaluation as E  # noqa: E402
+from jaxslam.jobs import replay  # noqa: E402
 from jaxslam.data import read_log, simulation_log, write_log  # noqa: E402
 
 

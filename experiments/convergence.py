@@ -1,4 +1,4 @@
-"""The convergence properties of EKF-SLAM (SLAM_REFERENCE §1) on the reference map.
+"""The convergence properties of EKF-SLAM (Dissanayake et al. 2001; the tutorial's convergence section) on the reference map.
 
     python experiments/convergence.py [--data ../shared/data/bailey_webmap] [--loops 2]
         [--pos-std 1.0] [--cases standard:0 standard:1 fej:1 ideal:1] [--seed 0]
@@ -438,7 +438,7 @@ def main(argv=None):
         f"{t[0]:.1f} s), J_i at the final landmark estimate. Total wall time {total:.0f} s.\n\n"
         + "\n".join(rows)
         + "\n\n"
-        "**What the figures show (SLAM_REFERENCE §1).** "
+        "**What the figures show (Dissanayake et al. 2001; the tutorial's convergence section).** "
         "(1) `determinants.png`: the log-determinant of every landmark's 2x2 block, of every "
         "landmark-pair 4x4 block and of the whole map block (the fixed set of all mapped "
         "landmarks, from the epoch the last one is added) never increases (largest one-epoch "
@@ -465,7 +465,7 @@ def main(argv=None):
         + " A landmark covariance below its bound means the filter has gained information about "
         "the unobservable global frame (x, y, heading) of the map, which no relative measurement "
         "can give: the spurious heading information of the standard EKF's linearisation "
-        "(SLAM_REFERENCE §6, Julier & Uhlmann 2001; Huang et al. 2008). With translation-only "
+        "(Julier & Uhlmann 2001; Huang et al. 2008). With translation-only "
         "initial uncertainty the standard EKF keeps the bound, as in the linear case. "
         "The FEJ EKF's unobservable directions are those of the system linearised at its first "
         "estimates: measured with J at each landmark's first estimate it never goes below the "

@@ -1,5 +1,5 @@
 """EKF-SLAM consistency on the reference map: the standard EKF and the published fixes
-(Bailey et al., IROS 2006; Huang et al. 2008; SLAM_REFERENCE §6).
+(Bailey et al., IROS 2006; Huang et al. 2008).
 
     python experiments/ekf_consistency.py [--data ../shared/data/bailey_webmap] [--runs 50]
         [--loops 2] [--association known] [--iterations 3]
@@ -257,7 +257,7 @@ def main(argv=None):
         f"{args.iterations} iterations; 'steering sigma x2' inflates only the filter's steering "
         f"noise. Total wall time {total:.0f} s.\n\n"
         + "\n".join(rows)
-        + "\n\n**What the figures show (SLAM_REFERENCE §6).** "
+        + "\n\n**What the figures show (Bailey et al. 2006; Huang et al. 2008).** "
         + "; ".join(verdict(v) for v in studies)[0].upper()
         + "; ".join(verdict(v) for v in studies)[1:]
         + ". Published behaviour (Bailey et al. 2006): the standard EKF becomes over-confident "

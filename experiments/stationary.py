@@ -1,4 +1,4 @@
-"""A stationary vehicle re-observing landmarks (Julier & Uhlmann 2001; SLAM_REFERENCE §6).
+"""A stationary vehicle re-observing landmarks (Julier & Uhlmann 2001).
 
     python experiments/stationary.py [--runs 200] [--epochs 500] [--landmarks 6]
         [--heading-std-deg 5] [--pos-std 0.1] [--variants standard fej ideal iekf]
@@ -260,7 +260,7 @@ def main(argv=None):
         "draws its initial estimate from it and its own observation noise. 95 % band of the "
         f"average pose NEES: [{band[0]:.3f}, {band[1]:.3f}]. Total wall time {total:.0f} s.\n\n"
         + "\n".join(rows)
-        + "\n\n**What the figures show (SLAM_REFERENCE §6).** Landmark observations from a "
+        + "\n\n**What the figures show (Julier & Uhlmann 2001).** Landmark observations from a "
         "vehicle that does not move carry no information about the global heading (nor x, y), "
         "so an estimator cannot reduce the heading error below its initial spread (the dashed "
         "Monte Carlo curves in `heading.png`: flat at the sample variance of the initial draw "

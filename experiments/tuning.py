@@ -1,6 +1,6 @@
 """Experiment: recover the noise sigmas (sigma_V, sigma_G, sigma_r, sigma_b) and a steering bias
 of the reference simulator on the reference map by maximising the EKF's innovation likelihood
-over simulated runs, from a x3 wrong start (SLAM_REFERENCE §6, Abbeel et al. 2005).
+over simulated runs, from a x3 wrong start (Abbeel et al. 2005).
 
     python experiments/tuning.py [--data ../shared/data/bailey_webmap] [--runs 50] [--out DIR]
 
@@ -9,7 +9,7 @@ steering offset (default 1 deg) in the filter's controls. The filter starts from
 and no bias; BFGS fits the four log-sigmas and the bias on `--runs` runs. The untuned, tuned and
 true-parameter filters are then compared on `--runs` fresh runs: average pose NEES against its
 chi-square band and position RMSE, over the whole loop and over the first `--window` seconds
-(EKF-SLAM is known to turn over-confident once its heading uncertainty grows, SLAM_REFERENCE §6,
+(EKF-SLAM is known to turn over-confident once its heading uncertainty grows, Bailey et al. 2006,
 so even the true parameters leave the band late in the loop).
 
 Writes DIR/tuning.png, DIR/results.md and DIR/results.json. Acceptance (printed): every fitted

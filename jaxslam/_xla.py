@@ -11,27 +11,26 @@ import jax.numpy as jnp
 
 # XLA:CPU hands dots, and multiply-reduce patterns, to YNNPACK library calls. For the small
 # matrices of a filter vmapped over runs (runs x 3x3, 2x73, (8, 3, 2) pairs summed into 3x3,
-# ...) a call cost more per run than the epoch's pass over the covariance; restricted to
-# convolutions (a filter has none), YNNPACK leaves them to XLA's own fused loops.
-# `experiments/bench_gradient.py` against `--xla-defaults` (reference map, known association,
-# both cores free): forward 10 runs 0.136 -> 0.120 s, 100 runs 1.336 -> 0.984 s; gradient
-# (remat) 1.384 -> 1.325 s and 12.30 -> 10.87 s; the main job 53.4-53.9k -> 56.7-57.4k
-# run-epochs/s; compile times the same. The option is experimental in XLA: where this jaxlib
-# lacks it (older, or renamed later) `filter_compiler_options` returns no options at all.
+# ...) a call costs more per run than the epoch's pass over the covariance; restricted to
+# convolutions (a filter has none), YNNPACK leaves them to XLA's own fused loops, which run
+# the forward pass, the gradient and the main job faster at the same compile time
+# (`experiments/bench_gradient.py` against its `--xla-defaults`; figures in
+# docs/benchmarks.md). The option is experimental in XLA: where this jaxlib lacks it (older,
+# or renamed later) `filter_compiler_options` returns no options at all.
 _CPU_FILTER_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"
 }
 
 # How the package compiles the simulator (`jaxslam.montecarlo`, `jaxslam.tuning`): its cost is
-# random-number generation, whose code LLVM spends ~2 s optimising at XLA's default level for
-# no gain; at level 1 the embedded scenario's vmapped simulator compiles in 1.4 s instead of
-# 3.3 s and gives the same bits in the same time. The filters keep the default level (level 1 does
-# not compile them faster and runs them ~2 % slower).
+# random-number generation, whose code LLVM spends seconds optimising at XLA's default level
+# for no gain; at level 1 it compiles in half the time and gives the same bits in the same
+# run time. The filters keep the default level (level 1 does not compile them faster and runs
+# them slower).
 SIMULATOR_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 # How `jaxslam.montecarlo` compiles the per-run statistics of a chunk (NEES, ATE, map RMSE,
 # ...): a few passes over the chunk's trajectories once per chunk, where the compile is the
-# cost (level 0: 0.33 s instead of 0.71 s for 500 runs of the embedded scenario).
+# cost (level 0 compiles them in about half the time).
 METRICS_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 

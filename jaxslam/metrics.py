@@ -1,4 +1,4 @@
-"""Statistics that judge a filter (SLAM_REFERENCE §5)."""
+"""Statistics that judge a filter (NEES and NIS with their chi-square bands: Bar-Shalom, Li & Kirubarajan 2001, ch. 5)."""
 
 from __future__ import annotations
 

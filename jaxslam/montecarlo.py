@@ -314,8 +314,8 @@ def _compile(lowered, options: dict[str, Any] | None = None):
 
 
 # On a CPU the filter streams each run's state through the cache once per epoch: a chunk whose
-# states fit in a few MiB runs from cache (reference map, capacity 40, 1000 runs on one core:
-# 33,000 run-epochs/s in one chunk of 1000, 50,000 in chunks of 64).
+# states fit in a few MiB runs from cache, markedly faster than one chunk of every run
+# (`jaxslam bench`, docs/benchmarks.md).
 _CPU_CHUNK_STATE_BYTES = 4 * 2**20
 _CPU_MIN_CHUNK = 32
 

@@ -1,8 +1,8 @@
 """Plain-numpy reference implementation of EKF-SLAM and FastSLAM.
 
-This module is an *independent* float64 re-implementation of the algorithms described in
-``docs/SLAM_REFERENCE.md`` (sections 2-4: Durrant-Whyte & Bailey 2006 and the Bailey & Nieto
-MATLAB simulators). It exists to cross-check the JAX kernels of ``jaxslam`` and as the
+This module is an *independent* float64 re-implementation of EKF-SLAM and FastSLAM as
+Durrant-Whyte & Bailey's tutorial (2006) and the Bailey & Nieto MATLAB simulators describe
+them. It exists to cross-check the JAX kernels of ``jaxslam`` and as the
 "plain numpy per-run loop" baseline in benchmarks. It uses numpy only, grows the state
 dynamically (like the MATLAB simulator) and favours clarity over speed, while vectorising
 within a step where that is natural.

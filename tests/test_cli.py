@@ -213,7 +213,8 @@ def test_variant_options_are_checked(capsys):
     assert re.search("--iterations goes with --filter iekf", capsys.readouterr().err)
 
 
-@pytest.mark.parametrize("blocks", [["0"], pytest.param(["0", "1"], marks=pytest.mark.slow)])
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
+@pytest.mark.parametrize("blocks", [["0"], ["0", "1"]])
 def test_bench_writes_a_complete_report(tmp_path, blocks):
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
     cfg = tmp_path / "small.json"

@@ -184,6 +184,7 @@ def test_many_slot_update_equals_numpy_reference(updated, form):
             np.testing.assert_allclose(infos.whitened[r], i_ref.whitened, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
 def test_many_slot_update_gradient_matches_finite_differences():
     """The many-slot update's derivatives: its leading-block solve is a linear solve whose
     reverse mode is the transposed substitution (`_solve_leading`), forward mode the plain

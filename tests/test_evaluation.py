@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import jaxslam as js
-from jaxslam import evaluation as E, replay
+from jaxslam import evaluation as E
+from jaxslam.jobs import replay
 from jaxslam.data import read_log, simulation_log, write_log
 
 try:

@@ -185,7 +185,7 @@ def test_known_ids_beyond_capacity_are_dropped(scn, runs):
 
 
 def _np_information_proposal(x, Pv, means, covs, z, R):
-    """SLAM_REFERENCE §3 verbatim (information form), re-linearised after each landmark."""
+    """The FastSLAM 2.0 proposal of Montemerlo et al. 2003 verbatim (information form), re-linearised after each landmark."""
     x, Pv = np.array(x), np.array(Pv)
     for m, C, zm in zip(means, covs, z, strict=True):
         dx, dy = m[0] - x[0], m[1] - x[1]

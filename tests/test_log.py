@@ -427,6 +427,7 @@ def test_replay_rejects_bad_choices(log_dir, tmp_path):
         replay.replay(no_ids, association="known")
 
 
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
 def test_tune_on_a_log_recovers_the_noise_and_writes_a_replayable_log_json(sim_run, tmp_path):
     """`jaxslam tune LOG`: a simulated log whose log.json states every sigma x2; fitting on the
     first minute with known ids brings the sigmas back towards the simulator's, and the written

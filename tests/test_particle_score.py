@@ -71,6 +71,7 @@ def test_stop_gradient_score_matches_the_kalman_score_and_the_detached_one_does_
     assert np.median(bad) > 0.25, bad
 
 
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
 def test_soft_resampling_score_is_close_on_a_short_run():
     errs = _rel_errors(15, range(5), resample_gradient="soft")
     assert np.median(errs) < 0.2, errs

@@ -125,6 +125,7 @@ print(json.dumps([{k: r[k] for k in keys} for r in rows]))
     np.testing.assert_allclose(a["final_pose_mean"], b["final_pose_mean"], rtol=1e-12)
 
 
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
 def test_cli_splits_runs_over_the_cores_and_resumes_on_another_count(tmp_path):
     """The CLI gives JAX one CPU device per core (``--cpu-devices``; default the cores this
     process may use); the chunks of a study do not depend on the device count, so a study
@@ -352,6 +353,7 @@ def test_default_chunks_keep_cpu_filter_states_in_cache(webmap):
     assert default_chunk_size(fs, webmap.noise(), webmap, budget=2**26) < 32
 
 
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
 def test_results_do_not_depend_on_the_chunking(tmp_path):
     """Every run is the same in any chunking: its counts (decisions, landmarks, failures)
     exactly, its statistics (ATE, RPE, NIS sums: reductions XLA vectorises with the chunk) and

@@ -1,6 +1,6 @@
 """EKF-SLAM variants: iterated EKF, first-estimates Jacobians (FEJ) and the ideal EKF.
 
-The properties checked (SLAM_REFERENCE §6; Huang, Mourikis & Roumeliotis 2008): the
+The properties checked (Bailey et al. 2006; Huang, Mourikis & Roumeliotis 2008): the
 observability matrix of the linearised system over a window has a 3-dimensional null space
 (global x, y and heading) for FEJ and ideal, 2 for the standard EKF; on a stationary vehicle
 the ideal (and FEJ) EKF's heading variance never drops below its initial value while the
@@ -345,7 +345,7 @@ def test_closed_form_prediction_is_the_step_recursion(variant):
 @pytest.mark.slow
 def test_ideal_and_fej_stay_consistent_where_the_standard_ekf_does_not(webmap):
     """One loop of the reference map, known association, 30 runs through `montecarlo`: the
-    standard EKF turns over-confident as the loop goes on (SLAM_REFERENCE §6) and its average
+    standard EKF turns over-confident as the loop goes on (Bailey et al. 2006) and its average
     pose NEES keeps growing; with Jacobians at the truth (ideal) or at the first estimates (FEJ)
     it stays bounded and the last third of the loop is back inside the 95 % band."""
     noise = webmap.noise()

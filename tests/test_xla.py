@@ -11,11 +11,13 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+import pytest
 
 import jaxslam as js
 from jaxslam import _xla
 
 
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
 def test_options_do_not_change_what_a_filter_computes():
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
     scn = js.Scenario.from_dict({**js.scenarios.loop().config, "landmarks": lm, "waypoints": wp})

@@ -59,11 +59,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..jobs.replay import replay_job
+    from ..jobs.replay import ReplayOptions, replay_job
 
-    s = replay_job(
-        args.log,
-        args.out,
+    options = ReplayOptions(
         filter=args.filter,
         association=args.association,
         capacity=args.capacity,
@@ -76,10 +74,15 @@ def run(args) -> int:
         max_dt=args.max_dt,
         num_particles=args.particles,
         seed=args.seed,
+        blocks=args.blocks,
+    )
+    s = replay_job(
+        args.log,
+        args.out,
+        options,
         plots=not args.no_plots,
         config=args.config,
         seconds=args.seconds,
-        blocks=args.blocks,
     )
     keys = (
         "seconds",

@@ -1,4 +1,4 @@
-"""Data association with static shapes (SLAM_REFERENCE §4)."""
+"""Data association with static shapes (the reference simulator's gates: accept below 4, new landmark above 25)."""
 
 from __future__ import annotations
 

@@ -78,29 +78,12 @@ def _resolve(log, name, value, default):
     return log.config.filter.get(name, default)
 
 
-def replay(
-    log,
-    *,
-    filter: str = "ekf",
-    association: str = "nn",
-    capacity: int | None = None,
-    gate_accept: float | None = None,
-    gate_new: float | None = None,
-    update: str = "batch",
-    max_steps: int | None = None,
-    min_range: float | None = None,
-    max_range: float | None = None,
-    max_dt: float | None = None,
-    noise=None,
-    num_particles: int = 100,
-    seed: int = 0,
-    blocks: int | tuple[int, ...] | str = "auto",
-) -> ReplayResult:
-    """Run a SLAM filter over a log (`jaxslam.data.Log` or a log folder).
+@dataclasses.dataclass(frozen=True)
+class ReplayOptions:
+    """How a log is replayed (`replay`, `replay_job`; `jaxslam.jobs.tune.tune_log` uses the
+    association and capacity). ``None`` means the log's own ``filter`` setting, else the
+    default named.
 
-    **Arguments:**
-
-    - `log`: the log, or the path of a log folder.
     - `filter`: a name from `jaxslam.filters.filter_names(simulation=False)`: ``"ekf"``
       (`EKFSLAM`), ``"iekf"``, ``"ekf-fej"``, ``"fastslam1"``, ``"fastslam2"`` (with
       `num_particles`).
@@ -117,7 +100,6 @@ def replay(
     - `max_dt`: the longest control step accepted (`jaxslam.data.log_epochs`).
     - `min_range`, `max_range`: use only observations in this range (default: the log's
       ``filter`` section, else all).
-    - `noise`: `NoiseParams` overriding the log's noise.
     - `num_particles`, `seed`: FastSLAM only.
     - `blocks`: EKF only: the leading blocks of slots the state grows through (`EKFSLAM`'s
       `blocks`): a long log is replayed on the slots it has mapped so far, at the price of one
@@ -126,28 +108,53 @@ def replay(
       state size^2 >= 2e9, ~10 s of whole-state filtering on one core), else none (Victoria
       Park, capacity 500: 7 blocks, 4.5x faster, compile 7 -> 34 s); ``0``: none.
     """
+
+    filter: str = "ekf"
+    association: str = "nn"
+    capacity: int | None = None
+    gate_accept: float | None = None
+    gate_new: float | None = None
+    update: str = "batch"
+    max_steps: int | None = None
+    min_range: float | None = None
+    max_range: float | None = None
+    max_dt: float | None = None
+    num_particles: int = 100
+    seed: int = 0
+    blocks: int | tuple[int, ...] | str = "auto"
+
+
+def _options(options: ReplayOptions | None, overrides: dict[str, Any], who: str) -> ReplayOptions:
+    """`options` (default `ReplayOptions()`) with the keyword `overrides`."""
+    base = ReplayOptions() if options is None else options
+    names = {f.name for f in dataclasses.fields(ReplayOptions)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise TypeError(f"{who}: unexpected keyword argument(s) {unknown}")
+    return dataclasses.replace(base, **overrides)
+
+
+def replay(
+    log, options: ReplayOptions | None = None, *, noise=None, **overrides: Any
+) -> ReplayResult:
+    """Run a SLAM filter over a log (`jaxslam.data.Log` or a log folder).
+
+    **Arguments:**
+
+    - `log`: the log, or the path of a log folder.
+    - `options`: a `ReplayOptions` (the filter, association, capacity, gates, ...); keyword
+      arguments override its fields (``replay(log, filter="fastslam2")``).
+    - `noise`: `NoiseParams` overriding the log's noise.
+
+    **Returns:** a `ReplayResult`.
+    """
     import jax
 
     from .. import filters as F
     from .._solution import result_message, result_name
 
-    log, filt, params, ep, key, pose0, cov0, st = _setup(
-        log,
-        filter=filter,
-        association=association,
-        capacity=capacity,
-        gate_accept=gate_accept,
-        gate_new=gate_new,
-        update=update,
-        max_steps=max_steps,
-        min_range=min_range,
-        max_range=max_range,
-        max_dt=max_dt,
-        noise=noise,
-        num_particles=num_particles,
-        seed=seed,
-        blocks=blocks,
-    )
+    o = _options(options, overrides, "replay")
+    log, filt, params, ep, key, pose0, cov0, st = _setup(log, o, noise=noise)
     meas, cfg, dtype = ep.measurements, log.config, ep.measurements.controls.dtype
     capacity, ga, gn, max_steps = st["capacity"], st["gate_accept"], st["gate_new"], st["max_steps"]
     run = F.run_filter
@@ -171,16 +178,18 @@ def replay(
     code = int(trace.result._value)
     dropped = int(np.asarray(trace.final_state.dropped))
     settings = {
-        "filter": filter,
-        "association": association,
+        "filter": o.filter,
+        "association": o.association,
         "capacity": capacity,
         "gate_accept": ga,
         "gate_new": gn,
-        "update": update,
+        "update": o.update,
         "max_steps": max_steps,
-        "min_range": float(cfg.filter.get("min_range", 0.0) if min_range is None else min_range),
+        "min_range": float(
+            cfg.filter.get("min_range", 0.0) if o.min_range is None else o.min_range
+        ),
         "max_range": jsonable(  # None: no limit
-            float(cfg.filter.get("max_range", math.inf) if max_range is None else max_range)
+            float(cfg.filter.get("max_range", math.inf) if o.max_range is None else o.max_range)
         ),
         "epochs": int(meas.num_epochs),
         "steps_per_epoch": int(meas.dt.shape[1]),
@@ -194,7 +203,7 @@ def replay(
         },
     }
     if filt.needs_key:  # a particle filter
-        settings.update(num_particles=num_particles, seed=seed)
+        settings.update(num_particles=o.num_particles, seed=o.seed)
     else:
         settings.update(blocks=list(filt.blocks))
     return ReplayResult(
@@ -219,26 +228,9 @@ def replay(
     )
 
 
-def _setup(
-    log,
-    *,
-    filter="ekf",
-    association="nn",
-    capacity=None,
-    gate_accept=None,
-    gate_new=None,
-    update="batch",
-    max_steps=None,
-    min_range=None,
-    max_range=None,
-    max_dt=None,
-    noise=None,
-    num_particles=100,
-    seed=0,
-    blocks=(),
-):
+def _setup(log, o: ReplayOptions, *, noise=None):
     """The log, filter, noise, epochs, key, initial pose and covariance and the resolved
-    settings of a replay (shared by `replay` and `tune_log`)."""
+    settings of a replay with options `o` (shared by `replay` and `tune_log`)."""
     import equinox as eqx
     import jax.numpy as jnp
     import jax.random as jr
@@ -248,8 +240,9 @@ def _setup(
 
     if not isinstance(log, Log):
         log = read_log(log)
-    if filter not in FILTERS:
-        raise ValueError(f"replay: filter must be one of {FILTERS}, got {filter!r}")
+    if o.filter not in FILTERS:
+        raise ValueError(f"replay: filter must be one of {FILTERS}, got {o.filter!r}")
+    association = o.association
     if association not in ASSOCIATIONS:
         raise ValueError(f"replay: association must be one of {ASSOCIATIONS}, got {association!r}")
     if association == "known" and not log.has_ids:
@@ -258,8 +251,10 @@ def _setup(
             f"({log.folder or 'the log'} has none)"
         )
     cfg = log.config
-    max_steps = _resolve(log, "max_steps", max_steps, None)
-    ep = log.epochs(max_steps=max_steps, min_range=min_range, max_range=max_range, max_dt=max_dt)
+    max_steps = _resolve(log, "max_steps", o.max_steps, None)
+    ep = log.epochs(
+        max_steps=max_steps, min_range=o.min_range, max_range=o.max_range, max_dt=o.max_dt
+    )
     meas = ep.measurements
     id_table = None
     if association == "known":  # slot = id: ids with holes are mapped to dense slots
@@ -267,25 +262,27 @@ def _setup(
         if id_table is not None:
             meas = eqx.tree_at(lambda m: m.ids, meas, jnp.asarray(slots))
             ep = dataclasses.replace(ep, measurements=meas)
+    capacity = o.capacity
     if capacity is None:
         if association == "known":
             need = int(max(int(np.max(np.asarray(meas.ids))) + 1, 1))  # slot = id
             capacity = max(need, int(cfg.filter.get("capacity", need)))
         else:
             capacity = int(cfg.filter.get("capacity", 400))
-    ga = float(_resolve(log, "gate_accept", gate_accept, 4.0))
-    gn = float(_resolve(log, "gate_new", gate_new, 25.0))
+    ga = float(_resolve(log, "gate_accept", o.gate_accept, 4.0))
+    gn = float(_resolve(log, "gate_new", o.gate_new, 25.0))
     motion, sensor = cfg.motion_model(), cfg.sensor()
     params = cfg.noise() if noise is None else noise
     kw = dict(association=association, gate_accept=ga, gate_new=gn)
-    if F.FILTERS[filter].cls is F.EKFSLAM:
+    if F.FILTERS[o.filter].cls is F.EKFSLAM:
+        blocks = o.blocks
         if isinstance(blocks, str) and blocks == "auto" and not _repays_blocks(meas, capacity):
             blocks = 0
-        kw.update(update_mode=update, blocks=blocks)
+        kw.update(update_mode=o.update, blocks=blocks)
     else:
-        kw.update(num_particles=num_particles)
-    filt = F.make_filter(filter, motion=motion, sensor=sensor, capacity=capacity, **kw)
-    key = jr.key(seed) if filt.needs_key else None
+        kw.update(num_particles=o.num_particles)
+    filt = F.make_filter(o.filter, motion=motion, sensor=sensor, capacity=capacity, **kw)
+    key = jr.key(o.seed) if filt.needs_key else None
     dtype = meas.controls.dtype
     pose0 = jnp.asarray(cfg.initial_pose, dtype)
     cov0 = jnp.asarray(cfg.initial_cov, dtype)
@@ -296,9 +293,10 @@ def _setup(
 
 
 def _repays_blocks(meas, capacity: int) -> bool:
-    """Whether leading blocks repay their compile time on this log: an EKF epoch on the whole
-    state costs ~6 ns per covariance entry on one CPU core and each block compiles in ~4 s, so
-    a log needs about 2e9 epoch-entries (~10 s of whole-state filtering) to gain."""
+    """Whether leading blocks repay their compile time on this log: each block is one more
+    copy of the epoch to compile (seconds), and the whole-state filtering it saves is worth
+    that once the log has about 2e9 epoch x covariance entries (an estimate from the costs
+    in docs/benchmarks.md, on one CPU core)."""
     n = 3 + 2 * capacity
     return meas.num_epochs * n * n >= 2e9
 
@@ -395,27 +393,16 @@ def _plot_nis(path: str, res: ReplayResult, gate: float, expected: float) -> Non
 def replay_job(
     log_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
+    options: ReplayOptions | None = None,
     *,
-    filter: str = "ekf",
-    association: str = "nn",
-    capacity: int | None = None,
-    gate_accept: float | None = None,
-    gate_new: float | None = None,
-    update: str = "batch",
-    max_steps: int | None = None,
-    min_range: float | None = None,
-    max_range: float | None = None,
-    max_dt: float | None = None,
-    num_particles: int = 100,
-    seed: int = 0,
     plots: bool = True,
     config: str | os.PathLike | None = None,
     seconds: float | None = None,
-    blocks: int | tuple[int, ...] | str = "auto",
+    **overrides: Any,
 ) -> dict[str, Any]:
     """Replay a log folder with a SLAM filter and write the results (see the module docs).
 
-    Arguments as `replay`; `plots=False` skips ``map.png`` and ``nis.png``; `config`: a
+    `options` and keyword `overrides` as `replay`; `plots=False` skips ``map.png`` and ``nis.png``; `config`: a
     ``log.json`` to use instead of the log's own (e.g. the one `tune_log` writes); `seconds`:
     replay only the first `seconds` of the log (`Log.head`).
 
@@ -433,22 +420,7 @@ def replay_job(
         log = dataclasses.replace(log, config=read_log_config(config))
     if seconds is not None:
         log = log.head(seconds)
-    res = replay(
-        log,
-        filter=filter,
-        association=association,
-        capacity=capacity,
-        gate_accept=gate_accept,
-        gate_new=gate_new,
-        update=update,
-        max_steps=max_steps,
-        min_range=min_range,
-        max_range=max_range,
-        max_dt=max_dt,
-        num_particles=num_particles,
-        seed=seed,
-        blocks=blocks,
-    )
+    res = replay(log, _options(options, overrides, "replay_job"))
     ga = res.settings["gate_accept"]
     nis = nis_statistics(res, ga)
     assoc = res.assoc
@@ -486,7 +458,8 @@ def replay_job(
     )
     write_map_csv(os.path.join(out_dir, "map.csv"), res)
     if ev is not None:
-        write_evaluation(out_dir, ev, plots=plots, title=f"{filter} / {association}")
+        title = f"{summary['filter']} / {summary['association']}"
+        write_evaluation(out_dir, ev, plots=plots, title=title)
     write_json(os.path.join(out_dir, "summary.json"), summary)
     if plots:
         gt_in_map = None

@@ -289,7 +289,7 @@ def tune_log(
     import jax
 
     from .. import filters as F
-    from .replay import _setup
+    from .replay import ReplayOptions, _setup
 
     _check_solver("tune_log", solver)
     if association not in ("known", "nn"):
@@ -304,9 +304,9 @@ def tune_log(
     log = read_log(log_dir)
     if config is not None:
         log = dataclasses.replace(log, config=read_log_config(config))
-    log, filt, params, ep, _, pose0, cov0, st = _setup(
-        log, association=association, capacity=capacity
-    )
+    # no leading blocks: a while_loop has no reverse mode
+    options = ReplayOptions(association=association, capacity=capacity, blocks=0)
+    log, filt, params, ep, _, pose0, cov0, st = _setup(log, options)
     t = np.asarray(ep.t)
     K = len(t) if seconds is None else int(np.searchsorted(t, t[0] + seconds, side="right"))
     if K < 2:

@@ -16,7 +16,7 @@ from .._misc import wrap_angle
 from .._text import read_json_object
 from ..models import Bicycle, NoiseParams, RangeBearing
 
-# Every tunable parameter of the reference simulator (SLAM_REFERENCE §4) with its default.
+# Every tunable parameter of the reference simulator (Bailey & Nieto's EKF-SLAM and FastSLAM simulators) with its default.
 # Angles are given in degrees here (as in the reference's configuration file) and converted once.
 DEFAULTS: dict[str, Any] = {
     "speed": 3.0,  # m/s
@@ -44,7 +44,7 @@ _INT_KEYS = {"obs_every", "loops"}
 class Scenario(eqx.Module):
     """A deterministic simulated course plus every parameter of the reference simulator.
 
-    The true vehicle follows the waypoints with noise-free controls (SLAM_REFERENCE §4), so its
+    The true vehicle follows the waypoints with noise-free controls (Bailey & Nieto's EKF-SLAM and FastSLAM simulators), so its
     trajectory (the *course*) is the same for every Monte Carlo run and is computed once, at
     construction; runs differ only by control and observation noise (see `jaxslam.simulate`).
     All shapes are therefore static: ``num_epochs`` observation epochs of ``obs_every`` control
