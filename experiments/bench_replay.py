@@ -37,8 +37,8 @@ import numpy as np  # noqa: E402
 
 import jaxslam as js  # noqa: E402
 from jaxslam import evaluation as E  # noqa: E402
-from jaxslam.jobs import replay  # noqa: E402
 from jaxslam.data import read_log, simulation_log, write_log  # noqa: E402
+from jaxslam.jobs import replay  # noqa: E402
 
 
 def _best(fn, repeats):

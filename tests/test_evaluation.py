@@ -16,8 +16,8 @@ import pytest
 
 import jaxslam as js
 from jaxslam import evaluation as E
-from jaxslam.jobs import replay
 from jaxslam.data import read_log, simulation_log, write_log
+from jaxslam.jobs import replay
 
 try:
     from evo_check import evo_metric
