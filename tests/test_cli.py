@@ -192,8 +192,9 @@ def test_filter_flags_build_the_variant(argv, expect):
     args = build_parser().parse_args(["montecarlo", *argv])
     f = _build_filter(args, js.scenarios.loop())
     for k, v in expect.items():
-        assert getattr(f, k) == v, k
-    assert (f.truth is not None) == (f.linearization == "ideal")
+        got = f.linearization.name if k == "linearization" else getattr(f, k)
+        assert got == v, k
+    assert (f.truth is not None) == isinstance(f.linearization, js.filters.Ideal)
 
 
 def test_tune_iterations_flag_and_its_old_name():

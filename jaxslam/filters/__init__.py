@@ -18,17 +18,20 @@ from ._driver import (
     default_checkpoint as default_checkpoint,
     run_filter as run_filter,
 )
-from ._ekf import (
-    EKFSLAM as EKFSLAM,
-    EKFInfo as EKFInfo,
-    EKFState as EKFState,
-    IdealTruth as IdealTruth,
-    Linearization as Linearization,
-)
+from ._ekf import EKFSLAM as EKFSLAM, EKFInfo as EKFInfo, EKFState as EKFState
 from ._fastslam import (
     FastSLAM as FastSLAM,
     FastSLAMInfo as FastSLAMInfo,
     FastSLAMState as FastSLAMState,
+)
+from ._linearization import (
+    FEJ as FEJ,
+    LINEARIZATIONS as LINEARIZATIONS,
+    AbstractLinearization as AbstractLinearization,
+    Ideal as Ideal,
+    IdealTruth as IdealTruth,
+    Linearization as Linearization,
+    Standard as Standard,
 )
 from ._pose import (
     propagate_pose as propagate_pose,

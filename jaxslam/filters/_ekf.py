@@ -1,4 +1,5 @@
-"""EKF-SLAM (SLAM_REFERENCE §2) with a fixed landmark capacity and static shapes."""
+"""EKF-SLAM (the tutorial's EKF-SLAM section; Bailey & Nieto's simulator) with a fixed
+landmark capacity and static shapes."""
 
 from __future__ import annotations
 
@@ -29,6 +30,13 @@ from ._association import (
 )
 from ._base import AbstractFilter, batch_max
 from ._jcbb import jcbb
+from ._linearization import (
+    LINEARIZATIONS,
+    AbstractLinearization,
+    Ideal,
+    IdealTruth,
+    Linearization,
+)
 from ._symcov import PLAIN, REVERSE
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -120,52 +128,6 @@ def _solve_leading(L, B, upd):
     return solve_lower(L, B, substitute=substitute)
 
 
-class Linearization(eqx.Module):
-    """Where the FEJ and ideal EKFs evaluate their Jacobians (carried in `EKFState.lin`).
-
-    - `pose`: the vehicle's first estimate of its current pose, ``x_{k|k-1}`` (the pose as
-      predicted, before the update that followed);
-    - `landmarks` ``(N, 2)``: each landmark's first estimate (its position when it was added);
-    - `step`: the number of control steps so far (the index into `IdealTruth.poses`).
-    """
-
-    pose: Float[Array, " 3"]
-    landmarks: Float[Array, "N 2"]
-    step: Int[Array, ""]
-
-
-class IdealTruth(eqx.Module):
-    """The true state for the "ideal" EKF (simulation only): `poses` ``(T, 3)``, the true pose
-    before each control step and after the last (index 0 is the start, so a run of ``K`` epochs
-    of ``S`` steps needs ``T >= K S + 1``), and `landmarks` ``(L, 2)``, the true landmark
-    positions indexed by true id (a slot's id is `EKFState.slot_id`)."""
-
-    poses: Float[Array, "T 3"]
-    landmarks: Float[Array, "L 2"]
-
-    def __init__(self, poses, landmarks):
-        poses = jnp.asarray(poses, dtype=float)
-        landmarks = jnp.asarray(landmarks, dtype=float)
-        if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 1:
-            raise ValueError(f"IdealTruth: poses must have shape (T, 3), got {poses.shape}")
-        if landmarks.ndim != 2 or landmarks.shape[1] != 2:
-            raise ValueError(f"IdealTruth: landmarks must have shape (L, 2), got {landmarks.shape}")
-        self.poses = poses
-        self.landmarks = landmarks
-
-    @classmethod
-    def from_scenario(cls, scenario: Scenario) -> IdealTruth:
-        """The true course and map of a simulated scenario."""
-        return cls(scenario.course_poses, scenario.landmarks)
-
-    def landmarks_of(self, ids: Int[Array, " k"], fallback: Float[Array, "k 2"]) -> Array:
-        """The true positions of landmarks `ids`; `fallback` where an id is unknown (< 0) or
-        not in the truth."""
-        L = self.landmarks.shape[0]
-        known = (ids >= 0) & (ids < L)
-        return jnp.where(known[:, None], self.landmarks[jnp.clip(ids, 0, L - 1)], fallback)
-
-
 class EKFState(eqx.Module):
     """EKF-SLAM state: ``mean = (x, y, phi, m_0x, m_0y, ...)`` of size ``3 + 2N`` and its
     covariance; slot ``j`` holds a landmark where ``active[j]``.
@@ -227,7 +189,9 @@ class EKFSLAM(AbstractFilter):
     stop-gradient NIS values) and held fixed for the gradient, i.e. the gradient is that of the
     filter with the association it actually chose.
 
-    **Variants** (SLAM_REFERENCE §6), all the same filter with a different linearisation:
+    **Variants** (the filters that study EKF-SLAM's inconsistency: Bailey et al. 2006, Huang
+    et al. 2008), all the same filter with a different linearisation
+    (`jaxslam.filters.Standard`, `FEJ`, `Ideal`):
 
     - ``iterations > 1``: the iterated EKF (Gauss-Newton on the epoch's update, re-linearised
       at each iterate; ``iterations=1`` is the EKF exactly);
@@ -277,9 +241,8 @@ class EKFSLAM(AbstractFilter):
     gate_new: float = eqx.field(static=True)
     heading_sensor: bool = eqx.field(static=True)
     heading_std: float = eqx.field(static=True)
-    linearization: Literal["standard", "fej", "ideal"] = eqx.field(static=True)
+    linearization: AbstractLinearization
     iterations: int = eqx.field(static=True)
-    truth: IdealTruth | None
     blocks: tuple[int, ...] = eqx.field(static=True)
     reverse_kernels: bool = eqx.field(static=True)
     reverse_mode: Literal["rules", "autodiff"] = eqx.field(static=True)
@@ -297,7 +260,7 @@ class EKFSLAM(AbstractFilter):
         gate_new: float = 25.0,
         heading_sensor: bool = False,
         heading_std: float = math.radians(0.01),
-        linearization: Literal["standard", "fej", "ideal"] = "standard",
+        linearization: AbstractLinearization | Literal["standard", "fej", "ideal"] = "standard",
         iterations: int = 1,
         truth: IdealTruth | None = None,
         blocks: int | Sequence[int] | Literal["auto"] = (),
@@ -319,11 +282,13 @@ class EKFSLAM(AbstractFilter):
         - `gate_accept`, `gate_new`: NIS gates: associate if NIS < `gate_accept`; a new landmark
           only if the smallest NIS exceeds `gate_new`; discard in between.
         - `heading_sensor`: also fuse the measurements' `heading` each epoch (std `heading_std`).
-        - `linearization`: where the Jacobians are evaluated: ``"standard"`` (the current
-          estimate), ``"fej"`` (first estimates) or ``"ideal"`` (the truth, needs `truth`).
+        - `linearization`: where the Jacobians are evaluated (`jaxslam.filters._linearization`):
+          `Standard()` (the current estimate), `FEJ()` (first estimates) or
+          `Ideal(truth)` (the truth), or their names ``"standard"``, ``"fej"``, ``"ideal"``
+          (with `truth`).
         - `iterations`: measurement-update iterations (``> 1``: iterated EKF; only with the
           standard linearisation, the others fix their linearisation points).
-        - `truth`: an `IdealTruth` (only for ``linearization="ideal"``).
+        - `truth`: an `IdealTruth` (only for ``linearization="ideal"``, given by name).
         - `blocks`: capacities of the smaller leading blocks of slots `run_filter` grows the
           state through (see above; the full capacity is always the last), or their number
           ``k`` (evenly spaced: ``ceil(capacity j / (k + 1))``, ``j = 1..k``); ``"auto"``: one
@@ -348,21 +313,31 @@ class EKFSLAM(AbstractFilter):
             )
         if not heading_std > 0:
             raise ValueError(f"EKFSLAM: heading_std must be > 0, got {heading_std}")
-        _check_choice("linearization", linearization, ("standard", "fej", "ideal"))
+        if isinstance(linearization, str):
+            _check_choice("linearization", linearization, tuple(LINEARIZATIONS))
+            if (linearization == "ideal") != (truth is not None):
+                raise ValueError(
+                    "EKFSLAM: linearization='ideal' needs truth=IdealTruth(...) (and only it "
+                    "takes one); EKFSLAM.from_scenario(scenario, linearization='ideal') fills it in"
+                )
+            if truth is not None and not isinstance(truth, IdealTruth):
+                raise TypeError(f"EKFSLAM: truth must be an IdealTruth, got {type(truth).__name__}")
+            cls = LINEARIZATIONS[linearization]
+            linearization = cls(truth) if cls is Ideal else cls()
+        elif not isinstance(linearization, AbstractLinearization):
+            raise TypeError(
+                "EKFSLAM: linearization must be a name or an AbstractLinearization, got "
+                f"{type(linearization).__name__}"
+            )
+        elif truth is not None:
+            raise ValueError("EKFSLAM: truth goes with linearization='ideal' (or Ideal(truth))")
         if int(iterations) != iterations or iterations < 1:
             raise ValueError(f"EKFSLAM: iterations must be a positive integer, got {iterations!r}")
-        if iterations > 1 and linearization != "standard":
+        if iterations > 1 and linearization.fixed:
             raise ValueError(
                 f"EKFSLAM: iterations > 1 re-linearises at each iterate, which "
-                f"linearization={linearization!r} does not do (it fixes the Jacobians)"
+                f"linearization={linearization.name!r} does not do (it fixes the Jacobians)"
             )
-        if (linearization == "ideal") != (truth is not None):
-            raise ValueError(
-                "EKFSLAM: linearization='ideal' needs truth=IdealTruth(...) (and only it takes "
-                "one); EKFSLAM.from_scenario(scenario, linearization='ideal') fills it in"
-            )
-        if truth is not None and not isinstance(truth, IdealTruth):
-            raise TypeError(f"EKFSLAM: truth must be an IdealTruth, got {type(truth).__name__}")
         self.motion = motion
         self.sensor = sensor
         self.capacity = int(capacity)
@@ -375,7 +350,6 @@ class EKFSLAM(AbstractFilter):
         self.heading_std = float(heading_std)
         self.linearization = linearization
         self.iterations = int(iterations)
-        self.truth = truth
         self.blocks = _check_blocks(blocks, self.capacity)
         self.reverse_kernels = bool(reverse_kernels)
         self.reverse_mode = reverse_mode
@@ -404,13 +378,7 @@ class EKFSLAM(AbstractFilter):
         pose = jnp.asarray(pose, dtype=float)
         mean = jnp.zeros(n, pose.dtype).at[:3].set(pose)
         cov = jnp.zeros((n, n), pose.dtype).at[:3, :3].set(jnp.asarray(pose_cov, pose.dtype))
-        lin = None
-        if self.linearization != "standard":
-            lin = Linearization(
-                pose=pose,
-                landmarks=jnp.zeros((self.capacity, 2), pose.dtype),
-                step=jnp.zeros((), jnp.int32),
-            )
+        lin = self.linearization.init_points(pose, self.capacity)
         return EKFState(
             mean=mean,
             cov=cov,
@@ -422,14 +390,12 @@ class EKFSLAM(AbstractFilter):
         )
 
     def check_data(self, data):
-        if self.truth is not None:
-            K, S = data.dt.shape
-            T = self.truth.poses.shape[0]
-            if T < K * S + 1:
-                raise ValueError(
-                    f"EKFSLAM(linearization='ideal'): the truth holds {T} poses but {K} epochs of "
-                    f"{S} steps need {K * S + 1} (one per control step plus the start)"
-                )
+        self.linearization.check_data(data)
+
+    @property
+    def truth(self) -> IdealTruth | None:
+        """The truth of the ideal linearisation (`Ideal`), else ``None``."""
+        return getattr(self.linearization, "truth", None)
 
     def predict(self, state, params, controls, dt, *, key=None):
         Q = params.Q.astype(state.mean.dtype)
@@ -481,13 +447,8 @@ class EKFSLAM(AbstractFilter):
         x0 = state.mean[:3]
         after = _recomputed(motion.trajectory)(x0, controls, dt)  # x_1..x_S, in closed form
         xv = after[-1]
-        if self.linearization == "ideal":  # the true poses the steps connect
-            a = jax.lax.dynamic_slice_in_dim(self.truth.poses, lin.step, S + 1)
-            at, first, later = a[:-1], a[0], a[1:]
-        else:  # F_u at the estimates; F_x from the (first) estimate of each pose to the next
-            at = jnp.concatenate([x0[None], after[:-1]])
-            first = x0 if lin is None else lin.pose
-            later = after
+        # F_u at `at`; the transition from the (first) estimate or true pose `first` on
+        at, first, later = self.linearization.epoch_points(lin, x0, after)
         _, Fu = _recomputed(jax.vmap(motion.jacobians))(at, controls, dt)  # (S, 3, c)
         d = later[-1, :2] - later[:, :2]  # a_S - a_{s+1}, (S, 2)
         B = jnp.stack(  # rigid_jacobian(a_{s+1}, a_S) F_u,s
@@ -506,23 +467,14 @@ class EKFSLAM(AbstractFilter):
         """`_propagate` for any motion model: a scan of the epoch's steps, composing ``P_vv``
         and ``Phi`` one step at a time."""
         motion = self.motion
-        variant = self.linearization
+        linearization = self.linearization
         lin = state.lin
-        truth = self.truth
 
         def step(carry, inp):
             xv, Pvv, Phi, anchor, k = carry
             u, h = inp
             xn = motion(xv, u, h)
-            if variant == "standard":
-                Fx, Fu = motion.jacobians(xv, u, h)
-            elif variant == "fej":  # from the first estimate of this pose to that of the next
-                _, Fu = motion.jacobians(xv, u, h)
-                Fx = motion.transition_jacobian(anchor, xn)
-            else:  # ideal: the true poses the step connects
-                x_true = truth.poses[k]
-                _, Fu = motion.jacobians(x_true, u, h)
-                Fx = motion.transition_jacobian(x_true, truth.poses[k + 1])
+            Fx, Fu = linearization.step_jacobians(motion, xv, xn, u, h, anchor, k)
             Pvv = _matmul3(_matmul3(Fx, Pvv), Fx.T) + _matmul3(_matmul3(Fu, Q), Fu.T)
             return (xn, Pvv, _matmul3(Fx, Phi), xn, k + 1), None
 
@@ -713,13 +665,7 @@ class EKFSLAM(AbstractFilter):
         """Where the observation Jacobians are evaluated: ``None`` (the current estimate,
         standard EKF and IEKF), or ``(pose (3,), landmarks (N, 2))``: the first estimates
         (FEJ) or the truth (ideal; a slot with no true id falls back to its estimate)."""
-        if self.linearization == "standard":
-            return None
-        lin = state.lin
-        if self.linearization == "fej":
-            return lin.pose, lin.landmarks
-        est = state.mean[3:].reshape(self.capacity, 2)
-        return self.truth.poses[lin.step], self.truth.landmarks_of(state.slot_id, est)
+        return self.linearization.observation_points(state, self.capacity)
 
     def _predict_observations(self, mean, points=None):
         """Predicted observations of every slot at `mean`, Jacobians at `points`."""
@@ -883,7 +829,6 @@ class EKFSLAM(AbstractFilter):
         n = state.mean.shape[0]
         M = z.shape[0]
         sensor = self.sensor
-        truth = self.truth
         ops = self._cov_ops
         mean = state.mean
         cov, top = ops.take_rows(state.cov, 3)
@@ -906,7 +851,7 @@ class EKFSLAM(AbstractFilter):
         if points is not None:
             # The landmark is carried rigidly with the pose: G_v = [I, J (m - p)], taken between
             # the pose's and the landmark's first estimates (FEJ) or true values (ideal).
-            m_lin = m_new if truth is None else truth.landmarks_of(ids, m_new)
+            m_lin = self.linearization.landmark_points(ids, m_new)
             Gv = jax.vmap(lambda m: rigid_jacobian(points[0], m)[:2])(m_lin)
         Gv = jnp.where(do[:, None, None], Gv, 0.0)
         Gz = jnp.where(do[:, None, None], Gz, 0.0)
