@@ -366,6 +366,7 @@ def test_linear_gaussian_convergence_properties():
 # -- the reference map -----------------------------------------------------------------------
 
 
+@pytest.mark.slow  # a Monte Carlo study: the slow tier (pytest -m slow)
 def test_known_association_nees_inside_band_first_minute(webmap):
     runs, K = 100, 300  # 300 epochs x 0.2 s = the first minute
     keys = jr.split(jr.key(0), runs)

@@ -291,6 +291,7 @@ def _pose_nees(truth, tr):
     return np.einsum("...i,...ij,...j->...", e, np.linalg.inv(np.asarray(tr.pose_cov)), e)
 
 
+@pytest.mark.slow  # a Monte Carlo study: the slow tier (pytest -m slow)
 def test_fastslam2_pose_nees_consistent(monte_carlo):
     anees = _pose_nees(monte_carlo["truth"], monte_carlo[2]).mean(axis=0)
     lo, hi = chi2.ppf([0.025, 0.975], 3 * RUNS) / RUNS
@@ -298,6 +299,7 @@ def test_fastslam2_pose_nees_consistent(monte_carlo):
     assert np.mean((anees > lo) & (anees < hi)) >= 0.8, (anees, lo, hi)
 
 
+@pytest.mark.slow  # a Monte Carlo study: the slow tier (pytest -m slow)
 def test_fastslam2_approaches_ekf(monte_carlo):
     ekf = monte_carlo["ekf"]
     fs = jax.tree.map(lambda a: a[:COMPARE], monte_carlo[2])
@@ -313,6 +315,7 @@ def test_fastslam2_approaches_ekf(monte_carlo):
     assert np.mean((ev > 0.5) & (ev < 2.0)) > 0.95
 
 
+@pytest.mark.slow  # a Monte Carlo study: the slow tier (pytest -m slow)
 def test_fastslam2_has_lower_weight_variance(monte_carlo):
     infos = {1: monte_carlo[1].info, 2: jax.tree.map(lambda a: a[:COMPARE], monte_carlo[2].info)}
     neff = {v: np.asarray(info.neff) for v, info in infos.items()}

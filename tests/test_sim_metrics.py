@@ -59,8 +59,10 @@ def test_simulation_is_deterministic_and_vmappable(loop):
     c = jax.vmap(js.simulate, (0, None))(jnp.stack([jr.key(3), jr.key(4)]), loop)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
+    # vmapped: the same runs to rounding (one call is one compiled program, fused; a vmap
+    # traced op by op need not round the same way)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(c)):
-        np.testing.assert_array_equal(x, y[0])
+        np.testing.assert_allclose(x, y[0], rtol=1e-12, atol=1e-12)
     assert not np.array_equal(c.measurements.z[0], c.measurements.z[1])
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -10,6 +12,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from .._measurements import Measurements
 from .._misc import wrap_angle
+from .._xla import SIMULATOR_COMPILER_OPTIONS
 from ..models import NoiseParams
 from ._scenario import Scenario
 
@@ -74,6 +77,18 @@ def simulate(key: PRNGKeyArray, scenario: Scenario, noise: NoiseParams | None = 
     """
     if noise is None:
         noise = scenario.noise()
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((key, scenario, noise)))
+    # Called eagerly: one compiled program (at the simulator's optimisation level,
+    # `jaxslam._xla`) instead of one per operation; inside a jit or vmap, traced inline.
+    return (_simulate if traced else _simulate_compiled)(key, scenario, noise)
+
+
+def _simulate(key, scenario, noise):
     ks = jnp.arange(scenario.num_epochs)
     keys = jax.vmap(jr.fold_in, (None, 0))(key, ks)
     return jax.vmap(simulate_epoch, (0, 0, None, None))(keys, ks, scenario, noise)
+
+
+_simulate_compiled = functools.partial(eqx.filter_jit, compiler_options=SIMULATOR_COMPILER_OPTIONS)(
+    _simulate
+)
