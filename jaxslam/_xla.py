@@ -15,7 +15,7 @@ import jax.numpy as jnp
 # convolutions (a filter has none), YNNPACK leaves them to XLA's own fused loops, which run
 # the forward pass, the gradient and the main job faster at the same compile time
 # (`experiments/bench_gradient.py` against its `--xla-defaults`; figures in
-# docs/benchmarks.md). The option is experimental in XLA: where this jaxlib lacks it (older,
+# docs/PERFORMANCE_HISTORY.md). The option is experimental in XLA: where this jaxlib lacks it (older,
 # or renamed later) `filter_compiler_options` returns no options at all.
 _CPU_FILTER_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"

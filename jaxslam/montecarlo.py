@@ -315,7 +315,7 @@ def _compile(lowered, options: dict[str, Any] | None = None):
 
 # On a CPU the filter streams each run's state through the cache once per epoch: a chunk whose
 # states fit in a few MiB runs from cache, markedly faster than one chunk of every run
-# (`jaxslam bench`, docs/benchmarks.md).
+# (`jaxslam bench`, docs/PERFORMANCE_HISTORY.md).
 _CPU_CHUNK_STATE_BYTES = 4 * 2**20
 _CPU_MIN_CHUNK = 32
 

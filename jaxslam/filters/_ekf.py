@@ -50,9 +50,9 @@ def _recomputed(f):
     inputs instead of stored. For the epoch's small elementwise pieces (the models and their
     Jacobians, the ``2k x 2k`` Cholesky factor, the triangular solves) storing means one
     scan output, i.e. one more kernel, per scalar intermediate per epoch: with them
-    recomputed a differentiated epoch stores 67 residuals instead of 186 (gradient benchmark:
-    1.46 -> 1.40 s, peak 28.3 -> 27.0 MB, its compile 21.9 -> 19.0 s). Forward runs are
-    unchanged. (The solve of the gain, `_solve_leading`, is a linear solve whose reverse mode
+    recomputed a differentiated epoch stores about a third of the residuals, and the gradient
+    runs faster, in less memory and compiles faster (docs/PERFORMANCE_HISTORY.md). Forward
+    runs are unchanged. (The solve of the gain, `_solve_leading`, is a linear solve whose reverse mode
     keeps only ``L`` and its solution: not recomputed.)"""
     return jax.checkpoint(lambda *a: f(*a), prevent_cse=False)
 
@@ -73,13 +73,12 @@ def _downdate(P, Wt, upd, kernel):
     block of slots is applied only if it holds an updated one (``lax.cond``, decided for the
     whole batch when the runs axis is named `RUN_AXIS`: a long log whose scans hold a few
     observations in many padded slots pays for the observations it has, not for the
-    padding). A pass of more rows is not cheaper than two: at n = 1003 XLA's fused
-    pass of 16 outer products per entry measured 2.3x (alone) to 4x (in a replay) the time of
-    one of 8.
+    padding). A pass of more rows is not cheaper than two: XLA's fused pass of 16 outer
+    products per entry costs several times one of 8 at large ``n``.
 
     ``Wt`` is materialised first (an optimisation barrier): XLA would otherwise fuse the
     elementwise (unrolled) triangular solve that makes it into the pass over ``P`` and
-    recompute it for every entry (measured 1.65x slower under ``vmap``)."""
+    recompute it for every entry (markedly slower under ``vmap``)."""
     Wt = jax.lax.optimization_barrier(Wt)
     k = upd.shape[0]
     if k <= _DOWNDATE_BLOCK:
@@ -107,7 +106,7 @@ def _solve_leading(L, B, upd):
     `solve_lower` with this substitution (``L`` is ``blockdiag(L_u, I)``, so the same switch
     solves the transposed system): reverse mode keeps ``L`` and the solution, which the
     downdate keeps anyway, where a switch of differentiated solves kept each branch's
-    residuals (a 100-landmark map with 11 slots: gradient peak 98 -> 80 MiB)."""
+    residuals (a larger gradient peak)."""
     k = upd.shape[0]
     if k <= _DOWNDATE_BLOCK:
         return solve_lower(L, B)

@@ -1,4 +1,5 @@
-"""FastSLAM 1.0 and 2.0 (SLAM_REFERENCE §3): a Rao-Blackwellised particle filter with a fixed
+"""FastSLAM 1.0 and 2.0 (Montemerlo et al. 2002, 2003; the tutorial's FastSLAM section): a
+Rao-Blackwellised particle filter with a fixed
 number of particles, a fixed landmark capacity and static shapes."""
 
 from __future__ import annotations
@@ -274,9 +275,8 @@ class FastSLAM(AbstractFilter):
 
             # Both versions go one step at a time (`step_trajectory`, not the closed form of
             # `AbstractMotionModel.trajectory` and EKFSLAM's pose covariance): batched over
-            # particles the loop is cheap and the closed form's extra rotations are not
-            # (measured, 100 particles x 8 runs: 1.0 440k -> 369k, 2.0 263k -> 218k
-            # particle-epochs/s).
+            # particles the loop is cheap and the closed form's extra rotations are not (the
+            # closed form ran both versions slower, docs/PERFORMANCE_HISTORY.md).
             def move(pose, eps):
                 return step_trajectory(motion, pose, controls + eps, dt)[-1]
 

@@ -218,7 +218,7 @@ def outer_products(P, Wt):
     """``P - Wt^T Wt`` for ``Wt`` ``(r, n)`` as a sum of outer products of its rows: one fused
     pass, exactly symmetric (the products ``w_i w_j`` and ``w_j w_i`` are the same number).
     The rows are contiguous, so the pass vectorises along them (with the gain as columns
-    ``(n, r)`` it is ~2x slower on one CPU core)."""
+    ``(n, r)`` it is slower on one CPU core)."""
     for c in range(Wt.shape[0]):
         P = P - Wt[c][:, None] * Wt[c][None, :]
     return P
@@ -231,8 +231,7 @@ def plain_downdate(P, Wt):
     would read the cotangent twice per row of ``Wt``. The product is written so that its
     transpose, ``Wt (P_bar + P_bar^T)``, contracts the rows of the symmetrised cotangent: with
     ``X = dWt^T Wt`` (the same value) it contracts its columns, which XLA:CPU's batched dot
-    ran 4.5x slower (100 runs of n = 73: 1.42 ms against 0.32 ms; the whole gradient of
-    `experiments/bench_gradient.py --runs 100` 13.1 -> 12.3 s)."""
+    runs several times slower (docs/PERFORMANCE_HISTORY.md)."""
     return outer_products(P, Wt)
 
 

@@ -296,7 +296,7 @@ def _repays_blocks(meas, capacity: int) -> bool:
     """Whether leading blocks repay their compile time on this log: each block is one more
     copy of the epoch to compile (seconds), and the whole-state filtering it saves is worth
     that once the log has about 2e9 epoch x covariance entries (an estimate from the costs
-    in docs/benchmarks.md, on one CPU core)."""
+    in docs/PERFORMANCE_HISTORY.md, on one CPU core)."""
     n = 3 + 2 * capacity
     return meas.num_epochs * n * n >= 2e9
 
