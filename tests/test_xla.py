@@ -130,3 +130,17 @@ def test_a_differentiated_run_stores_no_covariance_sized_mask():
         loss = lambda p: jt.innovation_nll(filt, p, data, checkpoint_every=ce)  # noqa: E731
         for program in (jax.jit(loss), jax.jit(jax.grad(loss))):
             assert not batched_mask.search(program.lower(params).as_text())
+
+
+def test_importing_the_package_loads_no_job_plot_or_cli():
+    """The package face imports the library only: the jobs, the benchmarks, the CLI and
+    matplotlib load on first use (``jaxslam.jobs.replay`` and ``jaxslam.plot`` as attributes)."""
+    code = (
+        "import sys, jaxslam\n"
+        "late = ['jaxslam.jobs', 'jaxslam.bench', 'jaxslam.cli', 'jaxslam.plot', 'matplotlib']\n"
+        "print(sorted(m for m in late if m in sys.modules))\n"
+        "print(jaxslam.jobs.replay.__name__, jaxslam.plot.__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["[]", "jaxslam.jobs.replay jaxslam.plot"]

@@ -15,3 +15,13 @@ them the same way:
 
 The library below (filters, studies, metrics) never imports this package.
 """
+
+import importlib as _importlib
+
+_JOBS = ("bench", "montecarlo", "replay", "simulate", "tune")
+
+
+def __getattr__(name: str):  # `jaxslam.jobs.replay` after `import jaxslam`, loaded on first use
+    if name in _JOBS:
+        return _importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
