@@ -147,8 +147,9 @@ def test_cli_splits_runs_over_the_cores_and_resumes_on_another_count(tmp_path):
         np.testing.assert_allclose(again[k], first[k], rtol=1e-12, err_msg=k)
     # Without the flag: one device per core this process may use, unless JAX's own are set.
     code = (
-        "import sys, jax; from jaxslam.cli import build_parser, _set_cpu_devices; "
-        "_set_cpu_devices(build_parser().parse_args(sys.argv[1:])); print(jax.device_count())"
+        "import sys, jax; from jaxslam.cli import build_parser; "
+        "from jaxslam.cli._options import set_cpu_devices; "
+        "set_cpu_devices(build_parser().parse_args(sys.argv[1:])); print(jax.device_count())"
     )
     for extra, want in (({}, len(os.sched_getaffinity(0))), ({"JAX_NUM_CPU_DEVICES": "3"}, 3)):
         r = subprocess.run(
