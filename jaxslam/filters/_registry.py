@@ -63,6 +63,19 @@ _FASTSLAM_OPTIONS = (
 )
 
 
+def _options_of(cls) -> set[str]:
+    """The keyword options a registered class takes: the shipped filters' lists (the EKF's
+    `iterations` only through a variant's defaults), else its constructor's keywords."""
+    if issubclass(cls, EKFSLAM):
+        return {*_EKF_OPTIONS, "gate_accept", "gate_new"}
+    if issubclass(cls, FastSLAM):
+        return {*_FASTSLAM_OPTIONS, "gate_accept", "gate_new"}
+    import inspect
+
+    params = inspect.signature(cls.__init__).parameters.values()
+    return {p.name for p in params if p.kind == p.KEYWORD_ONLY}
+
+
 def make_filter(
     name: str,
     scenario=None,
@@ -91,10 +104,7 @@ def make_filter(
         raise ValueError(f"unknown filter {name!r}: choose one of {', '.join(FILTERS)}")
     spec = FILTERS[name]
     options = {k: v for k, v in options.items() if v is not None}
-    allowed = set(spec.defaults) | set(
-        _EKF_OPTIONS if issubclass(spec.cls, EKFSLAM) else _FASTSLAM_OPTIONS
-    )
-    allowed |= {"gate_accept", "gate_new"}
+    allowed = set(spec.defaults) | _options_of(spec.cls)
     extra = sorted(set(options) - allowed)
     if extra:
         raise ValueError(f"filter {name!r} does not take {', '.join(extra)}")
