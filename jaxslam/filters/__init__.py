@@ -7,9 +7,11 @@ from ._association import (
     INVALID as INVALID,
     NEW as NEW,
     compact_ids as compact_ids,
+    dense_ids as dense_ids,
     expected_association as expected_association,
     individual_compatibility as individual_compatibility,
     nearest_neighbour as nearest_neighbour,
+    original_ids as original_ids,
 )
 from ._base import RUN_AXIS as RUN_AXIS, AbstractFilter as AbstractFilter
 from ._driver import (

@@ -93,3 +93,26 @@ def compact_ids(ids) -> tuple:
         return ids, None
     slots = np.where(a >= 0, np.searchsorted(used, a), -1).astype(a.dtype)
     return slots, used
+
+
+def dense_ids(meas):
+    """`meas` (a `jaxslam.Measurements`) with its ids on dense slots (`compact_ids`), and the
+    table that maps a slot back to its id (``None`` where the ids were dense already), for
+    known association."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    slots, table = compact_ids(meas.ids)
+    if table is not None:
+        meas = eqx.tree_at(lambda m: m.ids, meas, jnp.asarray(slots))
+    return meas, table
+
+
+def original_ids(slot_ids, table):
+    """The data's own ids of slots `slot_ids` (``-1`` stays), given `dense_ids`' table."""
+    import numpy as np
+
+    if table is None:
+        return slot_ids
+    ids = np.asarray(slot_ids)
+    return np.where(ids >= 0, table[np.maximum(ids, 0)], ids)

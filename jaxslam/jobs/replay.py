@@ -172,9 +172,7 @@ def replay(
     est = Estimates.from_run(ep, trace, step_pose, step_cov, pose0, cov0)
     t3 = time.perf_counter()
     means, covs, active, ids = filt.map_estimate(trace.final_state)
-    if "id_table" in st:  # the log's own ids of the known-association slots
-        ids = np.asarray(ids)
-        ids = np.where(ids >= 0, st.pop("id_table")[np.maximum(ids, 0)], ids)
+    ids = F.original_ids(ids, st.pop("id_table", None))  # the log's own ids
     code = int(trace.result._value)
     dropped = int(np.asarray(trace.final_state.dropped))
     settings = {
@@ -231,7 +229,6 @@ def replay(
 def _setup(log, o: ReplayOptions, *, noise=None):
     """The log, filter, noise, epochs, key, initial pose and covariance and the resolved
     settings of a replay with options `o` (shared by `replay` and `tune_log`)."""
-    import equinox as eqx
     import jax.numpy as jnp
     import jax.random as jr
 
@@ -258,10 +255,8 @@ def _setup(log, o: ReplayOptions, *, noise=None):
     meas = ep.measurements
     id_table = None
     if association == "known":  # slot = id: ids with holes are mapped to dense slots
-        slots, id_table = F.compact_ids(meas.ids)
-        if id_table is not None:
-            meas = eqx.tree_at(lambda m: m.ids, meas, jnp.asarray(slots))
-            ep = dataclasses.replace(ep, measurements=meas)
+        meas, id_table = F.dense_ids(meas)
+        ep = dataclasses.replace(ep, measurements=meas)
     capacity = o.capacity
     if capacity is None:
         if association == "known":

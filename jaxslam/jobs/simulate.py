@@ -65,21 +65,14 @@ def filter_job(
     **Returns:** ``(trace, {"epochs", "landmarks", "result"})``, ``result`` a `RESULTS` code."""
     import jax.random as jr
 
-    from ..filters import run_filter
+    from ..filters import dense_ids, original_ids, run_filter
 
     meas, f = load_measurements_npz(data)
     id_table = None
     if association == "known":
         if not (np.asarray(meas.ids)[np.asarray(meas.valid)] >= 0).all():
             raise ValueError("--association known needs `ids` >= 0 for every valid observation")
-        import equinox as eqx
-        import jax.numpy as jnp
-
-        from ..filters import compact_ids
-
-        slots, id_table = compact_ids(meas.ids)  # slot = id: ids with holes to dense slots
-        if id_table is not None:
-            meas = eqx.tree_at(lambda m: m.ids, meas, jnp.asarray(slots))
+        meas, id_table = dense_ids(meas)  # slot = id: ids with holes to dense slots
     if capacity is None:
         capacity = default_capacity(meas, num_landmarks, association)
     filt = make_filter(capacity)
@@ -87,9 +80,7 @@ def filter_job(
     key = jr.key(seed) if filt.needs_key else None
     tr = run_filter(filt, params, meas, init_pose=pose0, key=key, throw=False)
     means, covs, active, ids = filt.map_estimate(tr.final_state)
-    if id_table is not None:  # the data's own ids
-        ids = np.asarray(ids)
-        ids = np.where(ids >= 0, id_table[np.maximum(ids, 0)], ids)
+    ids = original_ids(ids, id_table)  # the data's own ids
     write_npz(
         out,
         t=np.asarray(f["t"]) if "t" in f else np.arange(1, meas.num_epochs + 1, dtype=float),
