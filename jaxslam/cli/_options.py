@@ -131,29 +131,15 @@ def blocks_arg(text: str):
 
 
 def build_scenario(args):
-    """The scenario the options name: the embedded loop, a ``--config`` JSON over it, or the
-    ``--landmarks``/``--waypoints`` CSV files."""
-    from .. import scenarios
-    from .._text import read_json_object
-    from ..data import load_scenario
-    from ..sim import Scenario
+    """The scenario the options name (`jaxslam.data.scenario_from_options`): the embedded loop,
+    a ``--config`` JSON over it, or the ``--landmarks``/``--waypoints`` CSV files."""
+    from ..data import scenario_from_options
 
-    overrides = {}
-    if args.config:
-        overrides.update(read_json_object(args.config))
-    if args.loops is not None:
-        overrides["loops"] = args.loops
     if (args.landmarks is None) != (args.waypoints is None):
         raise ValueError("--landmarks and --waypoints go together")
-    if args.landmarks:
-        lm = overrides.pop("landmarks", None)
-        wp = overrides.pop("waypoints", None)
-        if lm is not None or wp is not None:
-            raise ValueError("landmarks/waypoints given both in --config and as CSV")
-        return load_scenario(args.landmarks, args.waypoints, **overrides)
-    if "landmarks" in overrides or "waypoints" in overrides:
-        return Scenario.from_dict({**scenarios.loop().config, **overrides})
-    return scenarios.loop(**overrides)
+    return scenario_from_options(
+        landmarks=args.landmarks, waypoints=args.waypoints, config=args.config, loops=args.loops
+    )
 
 
 def build_filter(args, scenario):
