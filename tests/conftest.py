@@ -36,6 +36,24 @@ def webmap(webmap_dir):
     return js.data.load_webmap(webmap_dir, loops=1)
 
 
+def pytest_configure(config):
+    """The tests compile at XLA's backend optimisation level 0.
+
+    Their programs are small and compile-bound: about three quarters of the suite's time was
+    XLA's compile, most of it LLVM optimising code that then runs for milliseconds. Level 0
+    halves both tiers' time. The level is LLVM's, after XLA's own passes: the program, its
+    fusion and its arithmetic are the same, and `test_xla.py` checks that a filter, its
+    vmapped runs and its gradient compiled at XLA's default level give what they give at
+    level 0. ``JAXSLAM_TEST_XLA_DEFAULTS=1`` runs the tests at XLA's defaults. The flag is set
+    in the environment before JAX starts its backend, so the subprocesses of the CLI tests
+    inherit it; a program compiled with explicit options (the simulator's) keeps them."""
+    if os.environ.get("JAXSLAM_TEST_XLA_DEFAULTS") == "1":
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+
+
 os.environ.setdefault("MPLBACKEND", "Agg")
 # No persistent compilation cache from the CLI (in-process or in subprocesses): tests compile
 # afresh and write nothing under ~/.cache; a test that wants one passes --compile-cache.

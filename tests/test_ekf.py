@@ -60,13 +60,25 @@ def epoch(z, valid, ids):
     )
 
 
+# The filter's steps compiled whole (one program per filter configuration, shared by the cases
+# below), rather than run eagerly one operation at a time.
+@eqx.filter_jit
+def _update(ekf, state, meas):
+    return ekf.update(state, NOISE, meas)
+
+
+@eqx.filter_jit
+def _predict(ekf, state, controls, dt):
+    return ekf.predict(state, NOISE, controls, dt)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_predict_equals_naive_dense_formula(seed):
     rng = np.random.default_rng(seed)
     x, P, state = random_state(rng, 4, 6)
     ekf = js.EKFSLAM(js.Bicycle(WB), js.RangeBearing(), 6)
     controls = np.stack([rng.uniform(2, 4, 8), rng.uniform(-0.5, 0.5, 8)], axis=1)
-    out = ekf.predict(state, NOISE, jnp.asarray(controls), jnp.full(8, DT))
+    out = _predict(ekf, state, jnp.asarray(controls), jnp.full(8, DT))
     for u in controls:
         x, P = ref.ekf_predict(x, P, u, Q, DT, WB)
     n = len(x)
@@ -91,7 +103,7 @@ def test_update_and_augment_equal_numpy_reference(seed, mode, form):
     ]
     z_new = np.array([12.0, 0.4])
     z = np.stack(z_old + [z_new, np.zeros(2)])
-    st, info = ekf.update(state, NOISE, epoch(z, [True, True, True, False], [0, 2, 3, -1]))
+    st, info = _update(ekf, state, epoch(z, [True, True, True, False], [0, 2, 3, -1]))
     xr, Pr = ref.ekf_update(
         x, P, np.stack(z_old), np.array([0, 2]), R, batch=(mode == "batch"), form=form
     )
@@ -105,11 +117,6 @@ def test_update_and_augment_equal_numpy_reference(seed, mode, form):
     C = np.asarray(st.cov)[:n, :n]
     np.testing.assert_array_equal(C, C.T)
     assert np.linalg.eigvalsh(C).min() > 0
-
-
-@eqx.filter_jit
-def _update(ekf, state, meas):  # one compile per filter for all cases below
-    return ekf.update(state, NOISE, meas)
 
 
 @pytest.mark.parametrize(
@@ -234,9 +241,7 @@ def test_nearest_neighbour_equals_numpy_reference():
     z.append(np.array([20.0, -1.0]))  # far from any landmark: new
     z = np.stack(z)
     ekf = js.EKFSLAM(js.Bicycle(WB), js.RangeBearing(), 8, association="nn")
-    _, info = ekf.update(
-        state, NOISE, epoch(np.vstack([z, np.zeros((1, 2))]), [1, 1, 1, 0], [-1] * 4)
-    )
+    _, info = _update(ekf, state, epoch(np.vstack([z, np.zeros((1, 2))]), [1, 1, 1, 0], [-1] * 4))
     *_, rinfo = ref.nn_associate(x, P, z, R)
     np.testing.assert_array_equal(np.asarray(info.assoc)[:3], [1, 3, js.filters.NEW])
     np.testing.assert_array_equal(

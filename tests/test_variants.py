@@ -216,8 +216,8 @@ def test_iekf_converges_to_the_map_estimate_of_one_update(mode):
         f = js.EKFSLAM(
             js.Bicycle(), sensor, N, association="known", iterations=it, update_mode=mode
         )
-        out, _ = f.update(state, noise, meas)
-        grads[it] = np.linalg.norm(jax.grad(cost)(out.mean))
+        out, _ = eqx.filter_jit(f.update)(state, noise, meas)
+        grads[it] = np.linalg.norm(jax.jit(jax.grad(cost))(out.mean))
     if mode == "batch":
         assert grads[50] < 1e-8 * max(grads[1], 1.0), grads
     else:  # each observation's own update converges; the scan as a whole is not one MAP step

@@ -1,8 +1,9 @@
 """The package's XLA compile options (`jaxslam.filter_compiler_options`): what a filter
 compiled with them computes is what it computes without them, an XLA that does not know an
 option gets none, and asking for them is left to the first compile (importing the package
-does not start JAX's backend). And what XLA makes of the driver: a vmapped run reads the data
-in place, and a differentiated one calls no LAPACK kernel."""
+does not start JAX's backend). The tests' own backend level (0, `conftest.py`) computes what
+XLA's default level does. And what XLA makes of the driver: a vmapped run reads the data in
+place, and a differentiated one calls no LAPACK kernel."""
 
 import subprocess
 import sys
@@ -40,6 +41,39 @@ def test_options_do_not_change_what_a_filter_computes():
     np.testing.assert_array_equal(plain[-1], tuned[-1])  # the same associations
     for a, b in zip(plain[:-1], tuned[:-1]):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+
+
+# The gradient's program compiles for about 10 s at the default level: the slow tier.
+@pytest.mark.parametrize("what", ["runs", pytest.param("gradient", marks=pytest.mark.slow)])
+def test_the_tests_backend_level_computes_what_xlas_default_level_does(what):
+    """The tests compile at XLA's backend optimisation level 0 (`conftest.py`); a user's
+    program compiles at XLA's default, 3. Vmapped runs of a filter, and their gradient: the
+    same program after XLA's passes, and the same numbers to rounding."""
+    wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
+    scn = js.Scenario.from_dict({**js.scenarios.loop().config, "landmarks": lm, "waypoints": wp})
+    filt = js.EKFSLAM.from_scenario(scn, association="nn")
+    data = jax.vmap(lambda k: js.simulate(k, scn, scn.noise()))(jr.split(jr.key(3), 4))
+    meas = jax.tree.map(lambda a: a[:, :120], data.measurements)
+
+    def run(meas):
+        tr = js.run_filter(filt, scn.noise(), meas, throw=False)
+        return tr.pose, tr.pose_cov, tr.final_state.cov, tr.info.loglik, tr.info.assoc
+
+    def loss(noise, meas):
+        return jax.vmap(lambda m: js.innovation_nll(filt, noise, m))(meas).sum()
+
+    fn, args = (jax.vmap(run), (meas,)) if what == "runs" else (jax.grad(loss), (scn.noise(), meas))
+    lowered = jax.jit(fn).lower(*args)
+    low, default = (
+        lowered.compile(compiler_options={"xla_backend_optimization_level": level})
+        for level in (0, 3)
+    )
+    assert low.as_text() == default.as_text()  # the optimised HLO
+    for a, b in zip(jax.tree.leaves(low(*args)), jax.tree.leaves(default(*args))):
+        if jnp.issubdtype(a.dtype, jnp.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+        else:
+            np.testing.assert_array_equal(a, b)  # the associations
 
 
 def test_a_vmapped_run_makes_no_copy_of_the_data():

@@ -78,9 +78,11 @@ def simulate(key: PRNGKeyArray, scenario: Scenario, noise: NoiseParams | None = 
     if noise is None:
         noise = scenario.noise()
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((key, scenario, noise)))
-    # Called eagerly: one compiled program (at the simulator's optimisation level,
-    # `jaxslam._xla`) instead of one per operation; inside a jit or vmap, traced inline.
-    return (_simulate if traced else _simulate_compiled)(key, scenario, noise)
+    # Called eagerly: one compiled program at the simulator's optimisation level
+    # (`jaxslam._xla`). Traced (inside a jit, or an eager vmap): a nested jit, which a jit
+    # inlines and an eager vmap compiles as one program, not one per operation (compile
+    # options are for top-level programs only).
+    return (_simulate_nested if traced else _simulate_compiled)(key, scenario, noise)
 
 
 def _simulate(key, scenario, noise):
@@ -92,3 +94,4 @@ def _simulate(key, scenario, noise):
 _simulate_compiled = functools.partial(eqx.filter_jit, compiler_options=SIMULATOR_COMPILER_OPTIONS)(
     _simulate
 )
+_simulate_nested = eqx.filter_jit(_simulate)
