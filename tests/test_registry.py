@@ -29,7 +29,7 @@ def scn():
 )
 def test_each_name_builds_its_variant(scn, name, cls, attrs):
     f = make_filter(name, scn, association="known")
-    assert type(f) is cls and f.association == "known"
+    assert type(f) is cls and isinstance(f.association, js.filters.Known)
     assert f.capacity == scn.num_landmarks  # from_scenario's default for known association
     for k, v in attrs.items():
         assert getattr(f, k) == v, k

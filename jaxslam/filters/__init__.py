@@ -2,10 +2,15 @@
 
 from . import _resampling as resampling  # noqa: F401 (public submodule)
 from ._association import (
+    ASSOCIATIONS as ASSOCIATIONS,
     DISCARDED as DISCARDED,
     DROPPED as DROPPED,
     INVALID as INVALID,
+    JCBB as JCBB,
     NEW as NEW,
+    AbstractAssociation as AbstractAssociation,
+    Known as Known,
+    NearestNeighbour as NearestNeighbour,
     compact_ids as compact_ids,
     dense_ids as dense_ids,
     expected_association as expected_association,

@@ -1,7 +1,24 @@
-"""Data association with static shapes (the reference simulator's gates: accept below 4, new landmark above 25)."""
+"""Data association with static shapes (the reference simulator's gates: accept below 4, new
+landmark above 25): the kernels, and the strategies the filters compose, one small final class
+each:
+
+- `Known`: the measurements' true ids (slot = id);
+- `NearestNeighbour`: individual compatibility, the nearest compatible landmark;
+- `JCBB`: joint compatibility branch and bound (Neira & Tardos 2001; `jaxslam.filters._jcbb`),
+  which reads the joint covariance of the map (EKF-SLAM only).
+
+`EKFSLAM(association=...)` and `FastSLAM(association=...)` take one of these or its name
+(``"known"``, ``"nn"``, ``"jcbb"``, `ASSOCIATIONS`). A new strategy is one more subclass of
+`AbstractAssociation` here. The association is discrete: it is decided on the forward pass and
+held fixed for gradients.
+"""
 
 from __future__ import annotations
 
+import abc
+from typing import ClassVar
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
@@ -72,6 +89,171 @@ def expected_association(
     slot = jnp.argmax(match, axis=1).astype(jnp.int32)
     out = jnp.where(jnp.any(match, axis=1), slot, NEW)
     return jnp.where(valid & (ids >= 0), out, INVALID).astype(jnp.int32)
+
+
+class AbstractAssociation(eqx.Module):
+    """How each observation of a scan finds its landmark slot.
+
+    `associate` returns, per observation slot, a landmark slot (``>= 0``) or one of the codes
+    `NEW`, `DISCARDED`, `INVALID`, `DROPPED`; `new_slots` says where the observations marked
+    `NEW` go; `slots_needed` how many leading slots the next update may touch (`EKFSLAM`'s
+    leading blocks). Two class attributes declare what a strategy reads, so that a filter
+    computes only that: `needs_compatibility` (the ``(M, N)`` NIS matrix of every observation
+    against every slot, `individual_compatibility`) and `needs_joint` (the joint covariance of
+    the map, which only EKF-SLAM has).
+    """
+
+    name: ClassVar[str]
+    needs_compatibility: ClassVar[bool] = True
+    needs_joint: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def associate(
+        self,
+        sensor,
+        z: Float[Array, "M d"],
+        valid: Bool[Array, " M"],
+        ids: Int[Array, " M"],
+        active: Bool[Array, " N"],
+        nis: Float[Array, "M N"] | None,
+        nd: Float[Array, "M N"] | None,
+        joint: tuple | None = None,
+    ) -> Int[Array, " M"]:
+        """The association of one scan at the predicted state. `nis`, `nd`: from
+        `individual_compatibility` (``None`` where `needs_compatibility` is false); `joint`:
+        ``(zhat, Hv, Hf, cov, R)`` (where `needs_joint`), as `jaxslam.filters._jcbb.jcbb`
+        takes them."""
+
+    def new_slots(
+        self, active: Bool[Array, " N"], new: Bool[Array, " M"], ids: Int[Array, " M"]
+    ) -> Int[Array, " M"]:
+        """The slot each observation marked `NEW` fills (meaningful where `new`; ``>= N``: none
+        left): the next free ones, in observation order."""
+        n_new = new.astype(jnp.int32)
+        return jnp.sum(active).astype(jnp.int32) + jnp.cumsum(n_new) - n_new
+
+    def slots_needed(self, last, valid: Bool[Array, " M"], ids: Int[Array, " M"], capacity: int):
+        """The leading slots the next update may touch, given the `last` active slot (1-based):
+        one more per valid observation (each may start a landmark), at most `capacity`."""
+        return jnp.minimum(last + jnp.sum(valid), capacity)
+
+
+class Known(AbstractAssociation):
+    """The measurements' true ids: slot = id, so ids must be ``< capacity`` (an id beyond it
+    is `DROPPED`, and counted)."""
+
+    name: ClassVar[str] = "known"
+    needs_compatibility: ClassVar[bool] = False
+
+    def associate(self, sensor, z, valid, ids, active, nis, nd, joint=None):
+        N = active.shape[0]
+        in_range = (ids >= 0) & (ids < N)
+        j = jnp.clip(ids, 0, N - 1)
+        assoc = jnp.where(active[j], j, NEW)
+        assoc = jnp.where(valid & ~in_range, DROPPED, assoc)
+        return jnp.where(valid, assoc, INVALID).astype(jnp.int32)
+
+    def new_slots(self, active, new, ids):
+        N = active.shape[0]
+        return jnp.where((ids >= 0) & (ids < N), ids, N).astype(jnp.int32)
+
+    def slots_needed(self, last, valid, ids, capacity):
+        top = jnp.where((ids >= 0) & (ids < capacity), ids + 1, capacity)
+        return jnp.maximum(last, jnp.max(jnp.where(valid, top, 0)))
+
+
+class _Gated(AbstractAssociation):
+    """A strategy with the reference simulator's NIS gates: a pairing is compatible if its NIS
+    is below `gate_accept`; an observation starts a new landmark only if its smallest NIS
+    exceeds `gate_new` (or the map is empty); in between it is `DISCARDED`."""
+
+    gate_accept: float = eqx.field(static=True)
+    gate_new: float = eqx.field(static=True)
+
+    def __check_init__(self):
+        if not 0 <= self.gate_accept <= self.gate_new:
+            raise ValueError(
+                f"{type(self).__name__}: need 0 <= gate_accept <= gate_new, got "
+                f"{self.gate_accept}, {self.gate_new}"
+            )
+
+
+class NearestNeighbour(_Gated):
+    """Nearest neighbour with individual compatibility gating (`nearest_neighbour`)."""
+
+    name: ClassVar[str] = "nn"
+    gate_accept: float = eqx.field(static=True, default=4.0, converter=float)
+    gate_new: float = eqx.field(static=True, default=25.0, converter=float)
+
+    def associate(self, sensor, z, valid, ids, active, nis, nd, joint=None):
+        sg = jax.lax.stop_gradient
+        return nearest_neighbour(sg(nis), sg(nd), active, valid, self.gate_accept, self.gate_new)
+
+
+class JCBB(_Gated):
+    """Joint compatibility branch and bound (`jaxslam.filters._jcbb.jcbb`, bounded search),
+    on the joint covariance of the map: EKF-SLAM only."""
+
+    name: ClassVar[str] = "jcbb"
+    needs_joint: ClassVar[bool] = True
+    gate_accept: float = eqx.field(static=True, default=4.0, converter=float)
+    gate_new: float = eqx.field(static=True, default=25.0, converter=float)
+
+    def associate(self, sensor, z, valid, ids, active, nis, nd, joint=None):
+        from ._jcbb import jcbb
+
+        sg = jax.lax.stop_gradient
+        zhat, Hv, Hf, cov, R = joint
+        return jcbb(
+            sensor,
+            z,
+            valid,
+            sg(zhat),
+            sg(Hv),
+            sg(Hf),
+            sg(cov),
+            R,
+            active,
+            gate_accept=self.gate_accept,
+            gate_new=self.gate_new,
+        )
+
+
+ASSOCIATIONS = {"known": Known, "nn": NearestNeighbour, "jcbb": JCBB}
+"""The association strategies by name (the filters' ``association`` option)."""
+
+
+def make_association(
+    owner: str,
+    association: AbstractAssociation | str,
+    gate_accept: float | None,
+    gate_new: float | None,
+    allowed: tuple[str, ...],
+) -> AbstractAssociation:
+    """The strategy a filter's ``association``, ``gate_accept`` and ``gate_new`` arguments
+    name (`owner`: the filter, for the messages; `allowed`: the names it takes)."""
+    gates = {
+        k: v for k, v in (("gate_accept", gate_accept), ("gate_new", gate_new)) if v is not None
+    }
+    if isinstance(association, AbstractAssociation):
+        if gates:
+            raise ValueError(
+                f"{owner}: the gates of an association object are its own; pass "
+                f"{type(association).__name__}({', '.join(f'{k}=...' for k in gates)})"
+            )
+        strategy = association
+    elif isinstance(association, str) and association in allowed:
+        ga, gn = gates.get("gate_accept", 4.0), gates.get("gate_new", 25.0)
+        if not 0 <= ga <= gn:  # checked for every name (`from_scenario` passes its gates)
+            raise ValueError(f"{owner}: need 0 <= gate_accept <= gate_new, got {ga}, {gn}")
+        cls = ASSOCIATIONS[association]
+        strategy = cls(**gates) if issubclass(cls, _Gated) else cls()  # known: no gates
+    else:
+        raise ValueError(
+            f"{owner}: association must be one of {allowed} or an AbstractAssociation, got "
+            f"{association!r}"
+        )
+    return strategy
 
 
 def compact_ids(ids) -> tuple:

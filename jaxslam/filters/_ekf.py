@@ -22,14 +22,14 @@ from ..models._base import rigid_jacobian
 from ..sim import Scenario
 from ._association import (
     DROPPED,
-    INVALID,
     NEW,
+    AbstractAssociation,
+    Known,
     expected_association,
     individual_compatibility,
-    nearest_neighbour,
+    make_association,
 )
 from ._base import AbstractFilter, batch_max
-from ._jcbb import jcbb
 from ._linearization import (
     LINEARIZATIONS,
     AbstractLinearization,
@@ -233,11 +233,9 @@ class EKFSLAM(AbstractFilter):
     motion: AbstractMotionModel
     sensor: RangeBearing
     capacity: int = eqx.field(static=True)
-    association: Literal["nn", "known", "jcbb"] = eqx.field(static=True)
+    association: AbstractAssociation
     update_mode: Literal["batch", "sequential"] = eqx.field(static=True)
     form: Literal["cholesky", "joseph"] = eqx.field(static=True)
-    gate_accept: float = eqx.field(static=True)
-    gate_new: float = eqx.field(static=True)
     heading_sensor: bool = eqx.field(static=True)
     heading_std: float = eqx.field(static=True)
     linearization: AbstractLinearization
@@ -252,11 +250,11 @@ class EKFSLAM(AbstractFilter):
         sensor: RangeBearing,
         capacity: int,
         *,
-        association: Literal["nn", "known", "jcbb"] = "nn",
+        association: AbstractAssociation | Literal["nn", "known", "jcbb"] = "nn",
         update_mode: Literal["batch", "sequential"] = "batch",
         form: Literal["cholesky", "joseph"] = "cholesky",
-        gate_accept: float = 4.0,
-        gate_new: float = 25.0,
+        gate_accept: float | None = None,
+        gate_new: float | None = None,
         heading_sensor: bool = False,
         heading_std: float = math.radians(0.01),
         linearization: AbstractLinearization | Literal["standard", "fej", "ideal"] = "standard",
@@ -271,15 +269,18 @@ class EKFSLAM(AbstractFilter):
         - `motion`: the vehicle model (e.g. `jaxslam.Bicycle`).
         - `sensor`: the observation model (`jaxslam.RangeBearing`).
         - `capacity`: the number of landmark slots ``N`` (static; changing it recompiles).
-        - `association`: ``"known"`` (the measurements' true ids; slot = id, so ids must be
-          ``< capacity``), ``"nn"`` (nearest neighbour, individual compatibility) or ``"jcbb"``
-          (joint compatibility branch and bound, Neira & Tardos 2001; bounded search). The
-          association is discrete: it is chosen on the forward pass and held fixed for gradients.
+        - `association`: a strategy (`jaxslam.filters._association`): `Known()` (the
+          measurements' true ids; slot = id, so ids must be ``< capacity``),
+          `NearestNeighbour()` (individual compatibility) or `JCBB()` (joint compatibility
+          branch and bound, Neira & Tardos 2001; bounded search), or their names ``"known"``,
+          ``"nn"``, ``"jcbb"``. The association is discrete: it is chosen on the forward pass
+          and held fixed for gradients.
         - `update_mode`: ``"batch"`` (one joint update per scan, linearised at the predicted
           state) or ``"sequential"`` (one observation at a time, re-linearised each time).
         - `form`: ``"cholesky"`` or ``"joseph"`` covariance update.
-        - `gate_accept`, `gate_new`: NIS gates: associate if NIS < `gate_accept`; a new landmark
-          only if the smallest NIS exceeds `gate_new`; discard in between.
+        - `gate_accept`, `gate_new`: with an association given by name, its NIS gates
+          (default 4 and 25): associate if NIS < `gate_accept`; a new landmark only if the
+          smallest NIS exceeds `gate_new`; discard in between.
         - `heading_sensor`: also fuse the measurements' `heading` each epoch (std `heading_std`).
         - `linearization`: where the Jacobians are evaluated (`jaxslam.filters._linearization`):
           `Standard()` (the current estimate), `FEJ()` (first estimates) or
@@ -302,14 +303,10 @@ class EKFSLAM(AbstractFilter):
         """
         if int(capacity) != capacity or capacity < 1:
             raise ValueError(f"EKFSLAM: capacity must be a positive integer, got {capacity!r}")
-        _check_choice("association", association, ("nn", "known", "jcbb"))
+        association = make_association("EKFSLAM", association, gate_accept, gate_new, _ASSOCIATIONS)
         _check_choice("update_mode", update_mode, ("batch", "sequential"))
         _check_choice("form", form, ("cholesky", "joseph"))
         _check_choice("reverse_mode", reverse_mode, ("rules", "autodiff"))
-        if not 0 <= gate_accept <= gate_new:
-            raise ValueError(
-                f"EKFSLAM: need 0 <= gate_accept <= gate_new, got {gate_accept}, {gate_new}"
-            )
         if not heading_std > 0:
             raise ValueError(f"EKFSLAM: heading_std must be > 0, got {heading_std}")
         if isinstance(linearization, str):
@@ -343,8 +340,6 @@ class EKFSLAM(AbstractFilter):
         self.association = association
         self.update_mode = update_mode
         self.form = form
-        self.gate_accept = float(gate_accept)
-        self.gate_new = float(gate_new)
         self.heading_sensor = bool(heading_sensor)
         self.heading_std = float(heading_std)
         self.linearization = linearization
@@ -362,12 +357,14 @@ class EKFSLAM(AbstractFilter):
         p = scenario.params
         if kwargs.get("linearization") == "ideal":
             kwargs.setdefault("truth", IdealTruth.from_scenario(scenario))
-        kwargs.setdefault("gate_accept", p["gate_accept"])
-        kwargs.setdefault("gate_new", p["gate_new"])
+        if not isinstance(kwargs.get("association"), AbstractAssociation):
+            kwargs.setdefault("gate_accept", p["gate_accept"])
+            kwargs.setdefault("gate_new", p["gate_new"])
         kwargs.setdefault("heading_std", math.radians(p["sigma_heading_deg"]))
         if capacity is None:  # nearest neighbour may map spurious landmarks: leave headroom
             n = scenario.num_landmarks
-            capacity = n if kwargs.get("association", "nn") == "known" else 2 * n
+            known = kwargs.get("association", "nn") == "known"
+            capacity = n if known or isinstance(kwargs.get("association"), Known) else 2 * n
         cap = capacity
         return cls(scenario.motion_model(), scenario.sensor(), cap, **kwargs)
 
@@ -549,13 +546,8 @@ class EKFSLAM(AbstractFilter):
     def slots_needed(self, state, meas):
         """The leading slots the next update must see: every active slot and every slot the
         valid observations could fill (``capacity`` when a known id is out of range)."""
-        N = self.capacity
         last = jnp.max(jnp.where(state.active, jnp.arange(1, state.active.shape[0] + 1), 0))
-        valid = meas.valid
-        if self.association == "known":
-            top = jnp.where((meas.ids >= 0) & (meas.ids < N), meas.ids + 1, N)
-            return jnp.maximum(last, jnp.max(jnp.where(valid, top, 0)))
-        return jnp.minimum(last + jnp.sum(valid), N)
+        return self.association.slots_needed(last, meas.valid, meas.ids, self.capacity)
 
     def update(self, state, params, meas, *, key=None):
         R = params.R.astype(state.mean.dtype)
@@ -571,37 +563,11 @@ class EKFSLAM(AbstractFilter):
         zhat, Hv, Hf = self._predict_observations(state.mean, points)
         P, S = self._innovation_covariances(state.cov, Hv, Hf, R)
         state = eqx.tree_at(lambda s: s.cov, state, P)
-        nis_all, nd_all = individual_compatibility(self.sensor, z, zhat, S)
-        if self.association == "jcbb":  # joint compatibility; discrete, as nearest neighbour
-            assoc = jcbb(
-                self.sensor,
-                z,
-                valid,
-                jax.lax.stop_gradient(zhat),
-                jax.lax.stop_gradient(Hv),
-                jax.lax.stop_gradient(Hf),
-                jax.lax.stop_gradient(state.cov),
-                R,
-                state.active,
-                gate_accept=self.gate_accept,
-                gate_new=self.gate_new,
-            )
-        elif self.association == "nn":  # discrete: chosen on the forward pass, fixed for gradients
-            assoc = nearest_neighbour(
-                jax.lax.stop_gradient(nis_all),
-                jax.lax.stop_gradient(nd_all),
-                state.active,
-                valid,
-                self.gate_accept,
-                self.gate_new,
-            )
-        else:
-            ids = meas.ids
-            in_range = (ids >= 0) & (ids < self.capacity)
-            j = jnp.clip(ids, 0, self.capacity - 1)
-            assoc = jnp.where(state.active[j], j, NEW)
-            assoc = jnp.where(valid & ~in_range, DROPPED, assoc)
-            assoc = jnp.where(valid, assoc, INVALID)
+        nis_all, nd_all = individual_compatibility(self.sensor, z, zhat, S)  # also for `info`
+        joint = (zhat, Hv, Hf, state.cov, R) if self.association.needs_joint else None
+        assoc = self.association.associate(
+            self.sensor, z, valid, meas.ids, state.active, nis_all, nd_all, joint
+        )
         expected = expected_association(state.active, state.slot_id, meas.ids, valid)
         upd = assoc >= 0
         jsafe = jnp.where(upd, assoc, 0)
@@ -832,16 +798,12 @@ class EKFSLAM(AbstractFilter):
         mean = state.mean
         cov, top = ops.take_rows(state.cov, 3)
         new = assoc == NEW
-        if self.association == "known":
-            earlier = jnp.tril(jnp.ones((M, M), bool), -1)
-            repeat = jnp.any(earlier & new[None, :] & (ids[:, None] == ids[None, :]), axis=1)
-            slot = jnp.where((ids >= 0) & (ids < N), ids, N)
-            first_of_id = ~repeat
-        else:
-            slot = jnp.sum(state.active) + jnp.cumsum(new) - 1
-            first_of_id = jnp.ones(M, bool)
+        slot = self.association.new_slots(state.active, new, ids)
+        # A slot named twice in one scan (known association: a repeated new id) is filled once.
+        earlier = jnp.tril(jnp.ones((M, M), bool), -1)
+        repeat = jnp.any(earlier & new[None, :] & (slot[:, None] == slot[None, :]), axis=1)
         fits = (slot >= 0) & (slot < N)
-        do = new & fits & first_of_id
+        do = new & fits & ~repeat
         slot = jnp.where(do, slot, N).astype(jnp.int32)  # N: out of bounds, dropped by scatters
 
         xv = mean[:3]
@@ -899,6 +861,9 @@ def _check_blocks(blocks, capacity):
     if any(b < 1 or b > capacity for b in sizes):
         raise ValueError(f"EKFSLAM: blocks must lie in [1, capacity={capacity}], got {sizes}")
     return tuple(sorted(set(sizes) - {capacity}))
+
+
+_ASSOCIATIONS = ("nn", "known", "jcbb")
 
 
 def _check_choice(name, value, choices):

@@ -20,11 +20,12 @@ from ..models._base import step_trajectory
 from ..sim import Scenario
 from ._association import (
     DROPPED,
-    INVALID,
     NEW,
+    AbstractAssociation,
+    Known,
     expected_association,
     individual_compatibility,
-    nearest_neighbour,
+    make_association,
 )
 from ._base import AbstractFilter
 from ._resampling import RESAMPLERS, effective_sample_size, normalise_log_weights
@@ -112,13 +113,11 @@ class FastSLAM(AbstractFilter):
     capacity: int = eqx.field(static=True)
     num_particles: int = eqx.field(static=True)
     version: int = eqx.field(static=True)
-    association: Literal["nn", "known"] = eqx.field(static=True)
+    association: AbstractAssociation
     resample: Literal["systematic", "stratified", "multinomial", "residual"] = eqx.field(
         static=True
     )
     resample_threshold: float = eqx.field(static=True)
-    gate_accept: float = eqx.field(static=True)
-    gate_new: float = eqx.field(static=True)
     resample_gradient: Literal["stop_gradient", "soft", "none"] = eqx.field(static=True)
     soft_alpha: float = eqx.field(static=True)
 
@@ -130,11 +129,11 @@ class FastSLAM(AbstractFilter):
         *,
         num_particles: int = 100,
         version: Literal[1, 2] = 2,
-        association: Literal["nn", "known"] = "nn",
+        association: AbstractAssociation | Literal["nn", "known"] = "nn",
         resample: Literal["systematic", "stratified", "multinomial", "residual"] = "systematic",
         resample_threshold: float = 0.75,
-        gate_accept: float = 4.0,
-        gate_new: float = 25.0,
+        gate_accept: float | None = None,
+        gate_new: float | None = None,
         resample_gradient: Literal["stop_gradient", "soft", "none"] = "stop_gradient",
         soft_alpha: float = 0.5,
     ):
@@ -149,13 +148,17 @@ class FastSLAM(AbstractFilter):
           ``motion.noise_scale(dt)`` where the motion model has one) or ``2`` (FastSLAM 2.0: the
           locally optimal proposal, with the pose covariance predicted through
           ``motion.jacobians``).
-        - `association`: ``"known"`` (the measurements' true ids; slot = id, so ids must be
-          ``< capacity``, others are dropped and reported as `capacity_exceeded`) or ``"nn"``
-          (nearest neighbour, individual compatibility, per particle).
+        - `association`: a strategy (`jaxslam.filters._association`), per particle: `Known()`
+          (the measurements' true ids; slot = id, so ids must be ``< capacity``, others are
+          dropped and reported as `capacity_exceeded`) or `NearestNeighbour()` (individual
+          compatibility), or their names ``"known"``, ``"nn"``. A strategy that reads the joint
+          covariance of the map (`JCBB`) has none to read here: each particle's landmarks are
+          independent.
         - `resample`: ``"systematic"``, ``"stratified"``, ``"multinomial"`` or ``"residual"``.
         - `resample_threshold`: resample when ``N_eff < resample_threshold * P``; in ``(0, 1]``
           (the reference: 0.75).
-        - `gate_accept`, `gate_new`: NIS gates as in `EKFSLAM`.
+        - `gate_accept`, `gate_new`: with an association given by name, its NIS gates, as in
+          `EKFSLAM`.
         - `resample_gradient`: how gradients pass resampling (the ancestor indices are
           discrete). ``"stop_gradient"`` (default; Scibior & Wood 2021): the forward pass is
           unchanged, and a resampled particle's log-weight is ``log w_a - stop_gradient(log
@@ -177,7 +180,14 @@ class FastSLAM(AbstractFilter):
             )
         if isinstance(version, bool) or version not in (1, 2):
             raise ValueError(f"FastSLAM: version must be 1 or 2, got {version!r}")
-        _check_choice("association", association, ("nn", "known"))
+        association = make_association(
+            "FastSLAM", association, gate_accept, gate_new, ("nn", "known")
+        )
+        if association.needs_joint:
+            raise ValueError(
+                f"FastSLAM: association {association.name!r} reads the joint covariance of the "
+                "map, which a particle's independent landmarks do not have"
+            )
         _check_choice("resample", resample, tuple(RESAMPLERS))
         try:
             threshold = float(resample_threshold)
@@ -188,10 +198,6 @@ class FastSLAM(AbstractFilter):
                 "FastSLAM: resample_threshold must be in (0, 1] (resample when "
                 f"N_eff < threshold * num_particles), got {resample_threshold!r}"
             )
-        if not 0 <= gate_accept <= gate_new:
-            raise ValueError(
-                f"FastSLAM: need 0 <= gate_accept <= gate_new, got {gate_accept}, {gate_new}"
-            )
         self.motion = motion
         self.sensor = sensor
         self.capacity = int(capacity)
@@ -200,8 +206,6 @@ class FastSLAM(AbstractFilter):
         self.association = association
         self.resample = resample
         self.resample_threshold = threshold
-        self.gate_accept = float(gate_accept)
-        self.gate_new = float(gate_new)
         _check_choice("resample_gradient", resample_gradient, ("stop_gradient", "soft", "none"))
         if not 0.0 < float(soft_alpha) <= 1.0:
             raise ValueError(f"FastSLAM: soft_alpha must be in (0, 1], got {soft_alpha!r}")
@@ -214,11 +218,13 @@ class FastSLAM(AbstractFilter):
         capacity defaults to the number of landmarks (known association) or twice that
         (nearest neighbour). Other keywords go to `FastSLAM`."""
         p = scenario.params
-        kwargs.setdefault("gate_accept", p["gate_accept"])
-        kwargs.setdefault("gate_new", p["gate_new"])
+        if not isinstance(kwargs.get("association"), AbstractAssociation):
+            kwargs.setdefault("gate_accept", p["gate_accept"])
+            kwargs.setdefault("gate_new", p["gate_new"])
         if capacity is None:  # nearest neighbour may map spurious landmarks: leave headroom
             n = scenario.num_landmarks
-            capacity = n if kwargs.get("association", "nn") == "known" else 2 * n
+            known = kwargs.get("association", "nn") == "known"
+            capacity = n if known or isinstance(kwargs.get("association"), Known) else 2 * n
         cap = capacity
         return cls(scenario.motion_model(), scenario.sensor(), cap, **kwargs)
 
@@ -344,7 +350,7 @@ class FastSLAM(AbstractFilter):
         neff = effective_sample_size(lw)
         best = jnp.argmax(lw).astype(jnp.int32)
         info_nis, info_assoc = nis[best], assoc[best]
-        if self.association == "known":  # only the reported particle's NIS is needed
+        if not self.association.needs_compatibility:  # only the reported particle's NIS
             info_nis = self._known_nis(
                 state.poses[best],
                 state.pose_covs[best],
@@ -459,7 +465,6 @@ class FastSLAM(AbstractFilter):
         particle, its log incremental weight, its per-observation ``nis``/``assoc`` and its
         number of dropped observations."""
         sensor = self.sensor
-        N = self.capacity
 
         # 1. Associate at the particle's (predicted) pose.
         def predicted(m, C):
@@ -469,25 +474,18 @@ class FastSLAM(AbstractFilter):
                 S = S + Hv @ pose_cov @ Hv.T
             return sensor(pose, m), symmetrize(S)
 
-        if self.association == "nn":
+        if self.association.needs_compatibility:
             zhat, S = jax.vmap(predicted)(means, covs)
             nis_all, nd_all = individual_compatibility(sensor, z, zhat, S)
-            assoc = nearest_neighbour(
-                nis_all, nd_all, active, valid, self.gate_accept, self.gate_new
-            )
-            n_bad_ids = jnp.zeros((), jnp.int32)
-            upd = assoc >= 0
-            jsafe = jnp.where(upd, assoc, 0)
+        else:  # (known: slot = id; only the M observed slots are needed, below)
+            nis_all = nd_all = None
+        assoc = self.association.associate(sensor, z, valid, ids, active, nis_all, nd_all)
+        n_bad_ids = jnp.sum(assoc == DROPPED).astype(jnp.int32)  # (known: ids beyond capacity)
+        upd = assoc >= 0
+        jsafe = jnp.where(upd, assoc, 0)
+        if nis_all is not None:
             nis = jnp.take_along_axis(nis_all, jsafe[:, None], axis=1)[:, 0]
-        else:  # slot = id: only the M observed slots are needed
-            in_range = (ids >= 0) & (ids < N)
-            j = jnp.clip(ids, 0, N - 1)
-            assoc = jnp.where(active[j], j, NEW)
-            assoc = jnp.where(valid & ~in_range, DROPPED, assoc)
-            assoc = jnp.where(valid, assoc, INVALID).astype(jnp.int32)
-            n_bad_ids = jnp.sum(valid & ~in_range).astype(jnp.int32)
-            upd = assoc >= 0
-            jsafe = jnp.where(upd, assoc, 0)
+        else:
             nis = jnp.zeros(z.shape[0], pose.dtype)  # `update` computes the best particle's
         nis = jnp.where(upd, nis, 0.0)
 
@@ -588,16 +586,10 @@ class FastSLAM(AbstractFilter):
         per epoch, not once per observation."""
         sensor = self.sensor
         N = self.capacity
-        known = self.association == "known"
         dtype = pose.dtype
         upd = assoc >= 0
         new = assoc == NEW
-        if known:
-            s = jnp.where(ids < N, ids, N)
-        else:  # slots fill in order: the next free one, after the earlier new landmarks
-            n_new = new.astype(jnp.int32)
-            s = jnp.sum(active).astype(jnp.int32) + jnp.cumsum(n_new) - n_new
-        s = s.astype(jnp.int32)
+        s = self.association.new_slots(active, new, ids)  # (meaningful where `new`)
         do_new = new & (s >= 0) & (s < N)
         t = jnp.clip(jnp.where(upd, assoc, s), 0, N - 1).astype(jnp.int32)
         writes = upd | do_new
