@@ -84,11 +84,8 @@ def test_one_while_loop_per_phase_and_none_without_blocks(webmap, course):
     assert whiles(js.EKFSLAM.from_scenario(webmap, blocks=BLOCKS)) == len(BLOCKS) + 1
 
 
-@pytest.mark.parametrize(
-    "axis_name",
-    [js.RUN_AXIS, pytest.param(None, marks=pytest.mark.slow)],
-    ids=["named", "unnamed"],
-)
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
+@pytest.mark.parametrize("axis_name", [js.RUN_AXIS, None], ids=["named", "unnamed"])
 def test_blocks_under_vmap_equal_separate_runs(webmap, axis_name):
     """Named runs axis: one phase schedule for the batch (the largest need); unnamed: each run
     its own. Both give every run's own full-filter result."""

@@ -123,6 +123,7 @@ def test_bad_config_is_reported_with_line(tmp_path, capsys):
     assert "max_range` must be > 0" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
 def test_montecarlo_fastslam_reports_particle_statistics(tmp_path):
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
     cfg = tmp_path / "small.json"

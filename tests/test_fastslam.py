@@ -353,6 +353,7 @@ def dead_reckoning(scn, runs):
     return out
 
 
+@pytest.mark.slow  # a Monte Carlo study: the slow tier (pytest -m slow)
 @pytest.mark.parametrize("version", [1, 2])
 def test_dead_reckoning_is_the_motion_model(dead_reckoning, version):
     """The particle cloud's weighted mean and covariance are the EKF prediction's up to the

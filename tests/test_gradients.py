@@ -100,7 +100,7 @@ def test_gradients_match_finite_differences(scenario, data, association):
 @pytest.mark.parametrize(
     "association, mode, reverse",
     [
-        ("nn", "batch", False),
+        pytest.param("nn", "batch", False, marks=pytest.mark.slow),
         ("nn", "batch", True),
         pytest.param("known", "sequential", False, marks=pytest.mark.slow),
         pytest.param("known", "sequential", True, marks=pytest.mark.slow),

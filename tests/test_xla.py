@@ -122,6 +122,7 @@ def test_importing_the_package_does_not_start_jax():
     assert out.stdout.strip() == "3"
 
 
+@pytest.mark.slow  # a long check: the slow tier (pytest -m slow)
 def test_a_differentiated_run_calls_no_lapack():
     """jaxlib 0.10's batched LAPACK kernels can deadlock XLA's thread pool when two run side by
     side, as in a vmapped gradient (`jaxslam._misc`). With 5 observation slots the innovation
