@@ -1,8 +1,8 @@
 """The package's XLA compile options (`jaxslam.filter_compiler_options`): what a filter
 compiled with them computes is what it computes without them, an XLA that does not know an
 option gets none, and asking for them is left to the first compile (importing the package
-does not start JAX's backend). The tests' own backend level (0, `conftest.py`) computes what
-XLA's default level does. And what XLA makes of the driver: a vmapped run reads the data in
+does not start JAX's backend). The tests' own fast-compile settings (`conftest.py`) compute
+what XLA's defaults do. And what XLA makes of the driver: a vmapped run reads the data in
 place, and a differentiated one calls no LAPACK kernel."""
 
 import subprocess
@@ -43,12 +43,26 @@ def test_options_do_not_change_what_a_filter_computes():
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
 
 
+def _options(**opts):
+    """`opts` as compile options, without those this jaxlib does not know."""
+    return {k: v for k, v in opts.items() if _xla._accepted("cpu", ((k, v),))}
+
+
+# A user's program: XLA's defaults (the tests' environment sets other ones, `conftest.py`).
+XLA_DEFAULTS = _options(xla_backend_optimization_level=3, xla_cpu_use_fusion_emitters=True)
+# XLA's default passes and fused-loop emitters (the slow tier's settings, LLVM at level 0).
+LEVEL_0 = _options(xla_backend_optimization_level=0, xla_cpu_use_fusion_emitters=True)
+
+
 # The gradient's program compiles for about 10 s at the default level: the slow tier.
 @pytest.mark.parametrize("what", ["runs", pytest.param("gradient", marks=pytest.mark.slow)])
-def test_the_tests_backend_level_computes_what_xlas_default_level_does(what):
-    """The tests compile at XLA's backend optimisation level 0 (`conftest.py`); a user's
-    program compiles at XLA's default, 3. Vmapped runs of a filter, and their gradient: the
-    same program after XLA's passes, and the same numbers to rounding."""
+def test_the_tests_xla_settings_compute_what_xlas_defaults_do(what):
+    """The tests compile with fast-compile settings (`conftest.py`); a user's program with
+    XLA's defaults. Vmapped runs of a filter, and their gradient: the same numbers to rounding
+    under the tests' settings and at LLVM level 0, and at level 0 the same optimised HLO as at
+    XLA's default level 3."""
+    if jax.default_backend() != "cpu":
+        pytest.skip("XLA:CPU's settings")
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
     scn = js.Scenario.from_dict({**js.scenarios.loop().config, "landmarks": lm, "waypoints": wp})
     filt = js.EKFSLAM.from_scenario(scn, association="nn")
@@ -64,16 +78,16 @@ def test_the_tests_backend_level_computes_what_xlas_default_level_does(what):
 
     fn, args = (jax.vmap(run), (meas,)) if what == "runs" else (jax.grad(loss), (scn.noise(), meas))
     lowered = jax.jit(fn).lower(*args)
-    low, default = (
-        lowered.compile(compiler_options={"xla_backend_optimization_level": level})
-        for level in (0, 3)
-    )
-    assert low.as_text() == default.as_text()  # the optimised HLO
-    for a, b in zip(jax.tree.leaves(low(*args)), jax.tree.leaves(default(*args))):
-        if jnp.issubdtype(a.dtype, jnp.floating):
-            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
-        else:
-            np.testing.assert_array_equal(a, b)  # the associations
+    default = lowered.compile(compiler_options=XLA_DEFAULTS)
+    level0 = lowered.compile(compiler_options=LEVEL_0)
+    assert level0.as_text() == default.as_text()  # the optimised HLO
+    want = jax.tree.leaves(default(*args))
+    for compiled in (level0, lowered.compile()):  # the latter: the tests' settings
+        for a, b in zip(jax.tree.leaves(compiled(*args)), want):
+            if jnp.issubdtype(a.dtype, jnp.floating):
+                np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+            else:
+                np.testing.assert_array_equal(a, b)  # the associations
 
 
 def test_a_vmapped_run_makes_no_copy_of_the_data():
@@ -89,7 +103,9 @@ def test_a_vmapped_run_makes_no_copy_of_the_data():
     def run(meas):
         return js.run_filter(filt, scn.noise(), meas, saveat=none, throw=False).final_state.mean
 
-    memory = jax.jit(jax.vmap(run)).lower(data.measurements).compile().memory_analysis()
+    lowered = jax.jit(jax.vmap(run)).lower(data.measurements)
+    # compiled as a user's program is (the tests' fast-compile emitters fuse otherwise)
+    memory = lowered.compile(compiler_options=LEVEL_0).memory_analysis()
     assert memory.argument_size_in_bytes > 600_000  # the data: 352 epochs x 8 runs
     assert memory.temp_size_in_bytes < 0.5 * memory.argument_size_in_bytes
 

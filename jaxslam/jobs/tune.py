@@ -22,8 +22,16 @@ from .._xla import filter_jit
 from ..filters import EKFSLAM
 from ..models import NoiseParams
 from ..sim import Measurements, Scenario, SimData
-from ..tuning import FitResult, ModelParams, consistency, fit, simulate_runs, tune_spec
-from ..tuning._losses import _batch, _traces
+from ..tuning import (
+    FitResult,
+    ModelParams,
+    as_batch,
+    batch_traces,
+    consistency,
+    fit,
+    simulate_runs,
+    tune_spec,
+)
 
 SOLVERS: dict[str, Callable[[], optx.AbstractMinimiser | optx.AbstractLeastSquaresSolver]] = {
     "bfgs": lambda: optx.BFGS(rtol=1e-6, atol=1e-6),
@@ -142,7 +150,7 @@ def tune_job(
     simulated = data is None
     if simulated:
         data = simulate_runs(key, scenario, runs, **sim)
-    runs = int(_batch(data)[0].controls.shape[0])
+    runs = int(as_batch(data)[0].controls.shape[0])
     res = fit(
         filt,
         init,
@@ -219,7 +227,7 @@ def tune_job(
     out["seconds"] = time.perf_counter() - t0
     os.makedirs(out_dir, exist_ok=True)
     write_json(os.path.join(out_dir, "tune.json"), out)
-    K = _batch(data)[0].controls.shape[1]
+    K = as_batch(data)[0].controls.shape[1]
     times = scenario.epoch_times if K == scenario.num_epochs else np.arange(1, K + 1)
     plot.tuning(
         os.path.join(out_dir, "tune.png"),
@@ -236,7 +244,7 @@ def tune_job(
 
 @filter_jit
 def _nis_sums(filt, params, data, init_pose):
-    tr, _ = _traces(
+    tr, _ = batch_traces(
         filt, params, data, pose=False, init_pose=init_pose, init_cov=None, checkpoint_every=None
     )
     info = tr.info

@@ -11,7 +11,8 @@ calibration). The pieces:
   *wrapping* its models in `SteeringBias` and `RangeBias` (the base models are not changed).
 - Losses, plain differentiable functions of ``(filter, params, data)`` averaged over a batch of
   runs: `innovation_nll`, `pose_loss`, `nees_loss`, and `innovation_residuals` (whitened
-  innovations, for least-squares solvers).
+  innovations, for least-squares solvers); they share one trace call, `batch_traces` (the
+  filter vmapped over the runs of `as_batch(data)`), which a loss of one's own can use too.
 - `fit`: minimise a loss with an optimistix solver (BFGS by default, Levenberg-Marquardt on
   whitened innovations as an option) over a user-chosen subset of the parameters (an equinox
   filter spec), returning a `FitResult` with the loss history and the `optimistix.Solution`.
@@ -35,6 +36,8 @@ parameters does not flip a decision).
 from ._fit import FitResult as FitResult, fit as fit
 from ._losses import (
     LOSSES as LOSSES,
+    as_batch as as_batch,
+    batch_traces as batch_traces,
     innovation_nll as innovation_nll,
     innovation_residuals as innovation_residuals,
     loss_terms as loss_terms,

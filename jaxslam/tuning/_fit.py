@@ -20,9 +20,9 @@ from ..models import NoiseParams
 from ..sim import Measurements, SimData
 from ._losses import (
     LOSSES,
-    _batch,
     _nees_residuals,
     _pose_residuals,
+    as_batch,
     innovation_residuals,
     pose_loss,
 )
@@ -234,7 +234,7 @@ def fit(
     # likelihood per observation (the supervised losses are means already).
     scale = 1.0
     if loss == "nll":
-        meas, _ = _batch(data)
+        meas, _ = as_batch(data)
         scale = max(float(np.sum(np.asarray(meas.valid))) / meas.valid.shape[0], 1.0)
     args = (filt, frozen, data, pose0, cov0, jnp.asarray(scale, dtype), cfg)
 

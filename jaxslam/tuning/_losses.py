@@ -22,8 +22,9 @@ from ._params import ModelParams
 _LOGDET_OFFSET = 30.0
 
 
-def _batch(data):
-    """``(Measurements, Truth | None)`` with a leading run axis (added for a single run)."""
+def as_batch(data):
+    """`data` (a `SimData` or `Measurements`, one run or a batch) as ``(Measurements, Truth |
+    None)`` with a leading run axis (added for a single run)."""
     if isinstance(data, SimData):
         meas, truth = data.measurements, data.truth
     elif isinstance(data, Measurements):
@@ -51,11 +52,16 @@ def _resolve(filt, params):
     raise TypeError(f"tuning: params must be ModelParams or NoiseParams, got {type(params)}")
 
 
-def _traces(filt, params, data, *, pose, init_pose, init_cov, checkpoint_every, key=None):
-    """The batch's traces; a filter that samples runs run ``r`` with
-    ``jax.random.split(key, runs)[r]``."""
+def batch_traces(
+    filt, params, data, *, pose=True, init_pose=None, init_cov=None, checkpoint_every=None, key=None
+):
+    """`run_filter` vmapped over the runs of `data` (`as_batch`), the one trace call the
+    losses share: ``(Trace, Truth | None)``, the trace with a leading run axis. `params`: a
+    `NoiseParams` or a `ModelParams` (applied to `filt`); `pose`: save the poses;
+    `checkpoint_every`: as `run_filter`'s, or ``"auto"`` (`default_checkpoint`); a filter that
+    samples runs run ``r`` with ``jax.random.split(key, runs)[r]``."""
     filt, noise = _resolve(filt, params)
-    meas, truth = _batch(data)
+    meas, truth = as_batch(data)
     R, K = meas.controls.shape[:2]
     ce = default_checkpoint(K) if checkpoint_every == "auto" else checkpoint_every
     saveat = SaveAt(pose=pose, info=True)
@@ -136,7 +142,7 @@ def innovation_nll(
 
     **Returns:** a scalar.
     """
-    tr, _ = _traces(
+    tr, _ = batch_traces(
         filt,
         params,
         data,
@@ -170,7 +176,7 @@ def particle_nll(
 
     Arguments as `innovation_nll`, plus `key`.
     """
-    tr, _ = _traces(
+    tr, _ = batch_traces(
         filt,
         params,
         data,
@@ -196,7 +202,7 @@ def pose_loss(
     """Supervised: the mean squared pose error ``e_x^2 + e_y^2 + heading_weight e_phi^2``
     (m^2; `heading_weight` in m^2/rad^2) over the epochs and runs. Arguments as
     `innovation_nll`; `data` must be `SimData` (ground truth)."""
-    tr, truth = _traces(
+    tr, truth = batch_traces(
         filt,
         params,
         data,
@@ -223,7 +229,7 @@ def nees_loss(
     ``ANEES_k ~ 3``). The log makes over- and under-confidence by the same factor cost the same.
     Use a batch of many runs (a single run's NEES is one chi-square sample per epoch).
     Arguments as `innovation_nll`; `data` must be `SimData` (ground truth)."""
-    tr, truth = _traces(
+    tr, truth = batch_traces(
         filt,
         params,
         data,
@@ -248,7 +254,7 @@ def loss_terms(
 ) -> dict[str, Float[Array, ""]]:
     """`innovation_nll`, `pose_loss` and `nees_loss` (keys ``"nll"``, ``"pose"``, ``"nees"``)
     from one filter pass over `data` (`SimData`). Arguments as those functions."""
-    tr, truth = _traces(
+    tr, truth = batch_traces(
         filt,
         params,
         data,
@@ -290,7 +296,7 @@ def innovation_residuals(
     **Returns:** ``(residuals, nll)``: the flat residual vector
     and `innovation_nll`.
     """
-    tr, _ = _traces(
+    tr, _ = batch_traces(
         filt,
         params,
         data,
@@ -313,7 +319,7 @@ def innovation_residuals(
 
 
 def _pose_residuals(filt, params, data, *, init_pose, init_cov, ce, heading_weight):
-    tr, truth = _traces(
+    tr, truth = batch_traces(
         filt, params, data, pose=True, init_pose=init_pose, init_cov=init_cov, checkpoint_every=ce
     )
     _need_truth(truth, "pose_loss")
@@ -324,7 +330,7 @@ def _pose_residuals(filt, params, data, *, init_pose, init_cov, ce, heading_weig
 
 
 def _nees_residuals(filt, params, data, *, init_pose, init_cov, ce):
-    tr, truth = _traces(
+    tr, truth = batch_traces(
         filt, params, data, pose=True, init_pose=init_pose, init_cov=init_cov, checkpoint_every=ce
     )
     _need_truth(truth, "nees_loss")

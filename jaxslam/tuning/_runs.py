@@ -16,7 +16,7 @@ from .._xla import SIMULATOR_COMPILER_OPTIONS, filter_jit
 from ..filters import EKFSLAM
 from ..models import NoiseParams
 from ..sim import Scenario, SimData, simulate
-from ._losses import _traces
+from ._losses import batch_traces
 from ._params import ModelParams
 
 
@@ -57,7 +57,7 @@ def simulate_runs(
 
 @filter_jit
 def _consistency(filt, params, data, init_pose):
-    tr, truth = _traces(
+    tr, truth = batch_traces(
         filt, params, data, pose=True, init_pose=init_pose, init_cov=None, checkpoint_every=None
     )
     e = metrics.pose_error(truth.pose, tr.pose)
