@@ -222,7 +222,7 @@ def test_fastslam2_proposal_matches_information_form():
 
     def sample(e, upd):
         args = (x_pred, P_pred, lm, covs, z, slots, upd, R)
-        return f._sample_proposal(e, *map(jnp.asarray, args))
+        return f.proposal.sample(f.sensor, e, *map(jnp.asarray, args))
 
     x_s, log_ratio = jax.jit(jax.vmap(sample, (0, None)))(eps, upd)
     x_s, log_ratio = np.asarray(x_s), np.asarray(log_ratio)
@@ -444,6 +444,29 @@ def test_nearest_neighbour_association_and_overflow(scn, runs):
 def test_bad_arguments(scn, kwargs, match):
     with pytest.raises(ValueError, match=match):
         FastSLAM.from_scenario(scn, **kwargs)
+
+
+def test_the_proposal_is_a_class_that_version_names(scn):
+    from jaxslam.filters._proposal import MotionProposal, OptimalProposal
+
+    args = (js.Bicycle(), js.RangeBearing(), 4)
+    assert FastSLAM(*args).proposal == OptimalProposal() and FastSLAM(*args).version == 2
+    one = FastSLAM(*args, version=1)
+    assert one.proposal == MotionProposal() and one == FastSLAM(*args, proposal=MotionProposal())
+    assert FastSLAM(*args, version=1, proposal=MotionProposal()).version == 1
+    with pytest.raises(ValueError, match="disagree"):
+        FastSLAM(*args, version=2, proposal=MotionProposal())
+    with pytest.raises(TypeError, match="AbstractProposal"):
+        FastSLAM(*args, proposal="optimal")
+    # The motion model's proposal leaves the predicted pose as it is, with weight factor 1.
+    pose = jnp.array([1.0, 2.0, 0.3])
+    x, lr = MotionProposal().sample(js.RangeBearing(), jnp.ones(3), pose, *[None] * 7)
+    np.testing.assert_array_equal(x, pose)
+    assert float(lr) == 0.0
+    # Only the optimal proposal adds the pose's uncertainty to an innovation covariance.
+    S, Hv, Pv = jnp.eye(2), jnp.ones((2, 3)), jnp.eye(3)
+    np.testing.assert_array_equal(MotionProposal().innovation_covariance(S, Hv, Pv), S)
+    np.testing.assert_allclose(OptimalProposal().innovation_covariance(S, Hv, Pv), S + 3.0)
 
 
 def test_needs_key(scn, runs):

@@ -45,6 +45,12 @@ from ._pose import (
     propagate_poses as propagate_poses,
     step_estimates as step_estimates,
 )
+from ._proposal import (
+    PROPOSALS as PROPOSALS,
+    AbstractProposal as AbstractProposal,
+    MotionProposal as MotionProposal,
+    OptimalProposal as OptimalProposal,
+)
 from ._registry import (
     FILTERS as FILTERS,
     FilterSpec as FilterSpec,

@@ -13,10 +13,9 @@ import jax.numpy as jnp
 import jax.random as jr
 from jaxtyping import Array, Bool, Float, Int
 
-from .._misc import cholesky, symmetrize, wrap_angle
+from .._misc import symmetrize, wrap_angle
 from .._solution import RESULTS
 from ..models import AbstractMotionModel, RangeBearing
-from ..models._base import step_trajectory
 from ..sim import Scenario
 from ._association import (
     DROPPED,
@@ -28,6 +27,14 @@ from ._association import (
     make_association,
 )
 from ._base import AbstractFilter
+from ._proposal import (
+    PROPOSALS,
+    AbstractProposal,
+    _chol_jittered,
+    _inv2,
+    _jitter,
+    _wrap_diff,
+)
 from ._resampling import RESAMPLERS, effective_sample_size, normalise_log_weights
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -112,7 +119,7 @@ class FastSLAM(AbstractFilter):
     sensor: RangeBearing
     capacity: int = eqx.field(static=True)
     num_particles: int = eqx.field(static=True)
-    version: int = eqx.field(static=True)
+    proposal: AbstractProposal
     association: AbstractAssociation
     resample: Literal["systematic", "stratified", "multinomial", "residual"] = eqx.field(
         static=True
@@ -128,7 +135,8 @@ class FastSLAM(AbstractFilter):
         capacity: int,
         *,
         num_particles: int = 100,
-        version: Literal[1, 2] = 2,
+        version: Literal[1, 2] | None = None,
+        proposal: AbstractProposal | None = None,
         association: AbstractAssociation | Literal["nn", "known"] = "nn",
         resample: Literal["systematic", "stratified", "multinomial", "residual"] = "systematic",
         resample_threshold: float = 0.75,
@@ -147,7 +155,9 @@ class FastSLAM(AbstractFilter):
           samples its own control noise ``N(0, Q)`` at every step, times
           ``motion.noise_scale(dt)`` where the motion model has one) or ``2`` (FastSLAM 2.0: the
           locally optimal proposal, with the pose covariance predicted through
-          ``motion.jacobians``).
+          ``motion.jacobians``); default 2.
+        - `proposal`: the proposal itself (`jaxslam.filters._proposal`: `MotionProposal()`,
+          `OptimalProposal()`, or one's own `AbstractProposal`), in place of `version`.
         - `association`: a strategy (`jaxslam.filters._association`), per particle: `Known()`
           (the measurements' true ids; slot = id, so ids must be ``< capacity``, others are
           dropped and reported as `capacity_exceeded`) or `NearestNeighbour()` (individual
@@ -178,8 +188,20 @@ class FastSLAM(AbstractFilter):
             raise ValueError(
                 f"FastSLAM: num_particles must be a positive integer, got {num_particles!r}"
             )
-        if isinstance(version, bool) or version not in (1, 2):
-            raise ValueError(f"FastSLAM: version must be 1 or 2, got {version!r}")
+        if proposal is None:
+            version = 2 if version is None else version
+            if isinstance(version, bool) or version not in PROPOSALS:
+                raise ValueError(f"FastSLAM: version must be 1 or 2, got {version!r}")
+            proposal = PROPOSALS[version]()
+        elif not isinstance(proposal, AbstractProposal):
+            raise TypeError(
+                f"FastSLAM: proposal must be an AbstractProposal, got {type(proposal).__name__}"
+            )
+        elif version is not None and version != proposal.version:
+            raise ValueError(
+                f"FastSLAM: version={version!r} and proposal={type(proposal).__name__}() "
+                f"(FastSLAM {proposal.version}.0) disagree; pass one of them"
+            )
         association = make_association(
             "FastSLAM", association, gate_accept, gate_new, ("nn", "known")
         )
@@ -202,7 +224,7 @@ class FastSLAM(AbstractFilter):
         self.sensor = sensor
         self.capacity = int(capacity)
         self.num_particles = int(num_particles)
-        self.version = int(version)
+        self.proposal = proposal
         self.association = association
         self.resample = resample
         self.resample_threshold = threshold
@@ -231,6 +253,11 @@ class FastSLAM(AbstractFilter):
     @property
     def needs_key(self) -> bool:
         return True
+
+    @property
+    def version(self) -> int:
+        """1 (FastSLAM 1.0) or 2 (2.0): the proposal's (`jaxslam.filters._proposal`)."""
+        return self.proposal.version
 
     # -- the triple ---------------------------------------------------------------------------
     def init(self, params, pose, pose_cov, *, key=None):
@@ -267,42 +294,11 @@ class FastSLAM(AbstractFilter):
         Q = params.Q.astype(dtype)
         controls = jnp.asarray(controls).astype(dtype)
         dt = jnp.asarray(dt).astype(dtype)
-        motion = self.motion
         bad = ~jnp.all(jnp.isfinite(controls)) | ~jnp.all(jnp.isfinite(dt)) | jnp.any(dt < 0)
 
-        if self.version == 1:
-            if key is None:
-                raise ValueError("FastSLAM 1.0 samples control noise in `predict`: pass `key=`")
-            LQ = _chol_jittered(Q, _jitter(Q))
-            noise = jr.normal(key, (self.num_particles,) + controls.shape, dtype) @ LQ.T
-            scale = getattr(motion, "noise_scale", None)  # e.g. `WhiteControlNoise`
-            if scale is not None:
-                noise = noise * jax.vmap(scale)(dt).astype(dtype)[None, :, None]
-
-            # Both versions go one step at a time (`step_trajectory`, not the closed form of
-            # `AbstractMotionModel.trajectory` and EKFSLAM's pose covariance): batched over
-            # particles the loop is cheap and the closed form's extra rotations are not (the
-            # closed form ran both versions slower, docs/PERFORMANCE_HISTORY.md).
-            def move(pose, eps):
-                return step_trajectory(motion, pose, controls + eps, dt)[-1]
-
-            poses = jax.vmap(move)(state.poses, noise)
-            pose_covs = state.pose_covs
-        else:
-
-            def move(pose, Pv):
-                def step(carry, inp):
-                    x, Pv = carry
-                    u, h = inp
-                    Fx, Fu = motion.jacobians(x, u, h)
-                    Fx, Fu = Fx.astype(dtype), Fu.astype(dtype)
-                    Pv = Fx @ Pv @ Fx.T + Fu @ Q @ Fu.T
-                    return (motion(x, u, h).astype(dtype), Pv), None
-
-                (x, Pv), _ = jax.lax.scan(step, (pose, Pv), (controls, dt))
-                return x, symmetrize(Pv)
-
-            poses, pose_covs = jax.vmap(move)(state.poses, state.pose_covs)
+        poses, pose_covs = self.proposal.predict(
+            self.motion, state.poses, state.pose_covs, Q, controls, dt, key, self.num_particles
+        )
         return eqx.tree_at(
             lambda s: (s.poses, s.pose_covs, s.bad_data),
             state,
@@ -469,9 +465,7 @@ class FastSLAM(AbstractFilter):
         # 1. Associate at the particle's (predicted) pose.
         def predicted(m, C):
             Hv, Hf = sensor.jacobians(pose, m)
-            S = Hf @ C @ Hf.T + R
-            if self.version == 2:
-                S = S + Hv @ pose_cov @ Hv.T
+            S = self.proposal.innovation_covariance(Hf @ C @ Hf.T + R, Hv, pose_cov)
             return sensor(pose, m), symmetrize(S)
 
         if self.association.needs_compatibility:
@@ -490,12 +484,9 @@ class FastSLAM(AbstractFilter):
         nis = jnp.where(upd, nis, 0.0)
 
         # 2. Draw the pose.
-        if self.version == 2:
-            pose, log_ratio = self._sample_proposal(
-                eps, pose, pose_cov, means, covs, z, jsafe, upd, R
-            )
-        else:
-            log_ratio = jnp.zeros((), pose.dtype)
+        pose, log_ratio = self.proposal.sample(
+            sensor, eps, pose, pose_cov, means, covs, z, jsafe, upd, R
+        )
 
         # 3. Landmark updates (with the marginal likelihood) and new landmarks, in slot order.
         means, covs, active, slot_id, loglik, assoc, n_dropped = self._map_update(
@@ -522,57 +513,12 @@ class FastSLAM(AbstractFilter):
 
         def one(zm, m, C):
             Hv, Hf = sensor.jacobians(pose, m)
-            S = Hf @ C @ Hf.T + R
-            if self.version == 2:
-                S = S + Hv @ pose_cov @ Hv.T
+            S = self.proposal.innovation_covariance(Hf @ C @ Hf.T + R, Hv, pose_cov)
             nu = sensor.residual(zm, sensor(pose, m))
             return nu @ _inv2(symmetrize(S))[0] @ nu
 
         nis = jax.vmap(one)(z, means[j], covs[j])
         return jnp.where(upd, nis, 0.0)
-
-    def _sample_proposal(self, eps, x_pred, P_pred, means, covs, z, slots, upd, R):
-        """FastSLAM 2.0: the locally optimal proposal of one particle, sampled as
-        ``mean + chol(P_v) eps``.
-
-        Sequentially over the re-observed landmarks (re-linearised at the refined mean),
-        ``P_v <- (H_v^T S_j^-1 H_v + P_v^-1)^-1`` and ``mean += P_v H_v^T S_j^-1 nu_j`` with
-        ``S_j = H_f P_f H_f^T + R``, written in the equivalent Kalman (Joseph) form so that a
-        singular ``P_pred`` needs no inverse. Returns the sample ``x_s ~ N(mean, P_v)`` and
-        ``log N(x_s; x_pred, P_pred) - log N(x_s; mean, P_v)``. The mean is carried as an offset
-        from ``x_pred``, so that the densities are evaluated on small differences.
-        """
-        sensor = self.sensor
-        dtype = x_pred.dtype
-        eye3 = jnp.eye(3, dtype=dtype)
-        P_pred = symmetrize(P_pred)
-
-        def step(carry, inp):
-            delta, Pv = carry
-            zm, j, u = inp
-            x = _add_pose(x_pred, delta)
-            m, C = means[j], covs[j]
-            Hv, Hf = sensor.jacobians(x, m)
-            nu = sensor.residual(zm, sensor(x, m))
-            Sj = symmetrize(Hf @ C @ Hf.T + R)
-            PHt = Pv @ Hv.T
-            K = PHt @ _inv2(Hv @ PHt + Sj)[0]
-            A = eye3 - K @ Hv
-            Pv_new = symmetrize(A @ Pv @ A.T + K @ Sj @ K.T)
-            delta_new = delta + K @ nu
-            return (jnp.where(u, delta_new, delta), jnp.where(u, Pv_new, Pv)), None
-
-        (delta, Pv), _ = jax.lax.scan(step, (jnp.zeros(3, dtype), P_pred), (z, slots, upd))
-        jitter = _jitter(P_pred)
-        L_prop = _chol_jittered(Pv, jitter)
-        L_prior = _chol_jittered(P_pred, jitter)
-        d_s = delta + L_prop @ eps
-        x_s = _add_pose(x_pred, d_s)
-        d_prior = d_s.at[2].set(_wrap_diff(d_s[2]))
-        d_prop = d_s - delta
-        d_prop = d_prop.at[2].set(_wrap_diff(d_prop[2]))
-        log_ratio = _mvn_logpdf(d_prior, L_prior) - _mvn_logpdf(d_prop, L_prop)
-        return x_s, log_ratio
 
     def _map_update(self, pose, means, covs, active, slot_id, z, assoc, ids, R):
         """Sequentially over the observations: the 2x2 EKF update of the associated landmark
@@ -662,64 +608,6 @@ def _best_first(ancestors, best):
     k = jnp.argmax(ancestors == best)
     a0, ak = ancestors[0], ancestors[k]
     return ancestors.at[0].set(ak).at[k].set(a0)
-
-
-def _wrap_diff(a):
-    """Wrap an angle difference to [-pi, pi] without the rounding of `wrap_angle` near zero
-    (``(a + pi) mod 2 pi - pi`` loses the low bits of a tiny ``a``; this returns it exactly)."""
-    two_pi = 2 * math.pi
-    return a - two_pi * jnp.round(a / two_pi)
-
-
-def _add_pose(x, d):
-    y = x + d
-    return y.at[2].set(wrap_angle(y[2]))
-
-
-def _inv2(S):
-    """Inverse and log-determinant of a symmetric positive definite 2x2 matrix, in closed form
-    (elementwise, so batches of them vectorise well on every backend)."""
-    a, b, d = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), S[1, 1]
-    det = a * d - b * b
-    inv = jnp.stack([jnp.stack([d, -b]), jnp.stack([-b, a])]) / det
-    return inv, jnp.log(det)
-
-
-def _chol3(A, floor):
-    """Lower Cholesky factor of a symmetric positive (semi-)definite 3x3 matrix, in closed form;
-    the pivots are kept ``>= floor > 0``, so rounding cannot make a near-singular matrix NaN."""
-    l00 = jnp.sqrt(jnp.maximum(A[0, 0], floor))
-    l10 = A[1, 0] / l00
-    l20 = A[2, 0] / l00
-    l11 = jnp.sqrt(jnp.maximum(A[1, 1] - l10 * l10, floor))
-    l21 = (A[2, 1] - l20 * l10) / l11
-    l22 = jnp.sqrt(jnp.maximum(A[2, 2] - l20 * l20 - l21 * l21, floor))
-    z = jnp.zeros_like(l00)
-    return jnp.stack([jnp.stack([l00, z, z]), jnp.stack([l10, l11, z]), jnp.stack([l20, l21, l22])])
-
-
-def _mvn_logpdf(x, L):
-    """``log N(x; 0, L L^T)`` for a lower-triangular 3x3 ``L`` (forward substitution)."""
-    v0 = x[0] / L[0, 0]
-    v1 = (x[1] - L[1, 0] * v0) / L[1, 1]
-    v2 = (x[2] - L[2, 0] * v0 - L[2, 1] * v1) / L[2, 2]
-    maha = v0 * v0 + v1 * v1 + v2 * v2
-    return -0.5 * maha - jnp.sum(jnp.log(jnp.diagonal(L))) - 1.5 * _LOG_2PI
-
-
-def _jitter(P):
-    """A tiny diagonal loading relative to the dtype's resolution and ``P``'s scale, so that a
-    (near-)singular covariance (e.g. zero control noise) can be Cholesky-factored."""
-    eps = jnp.finfo(P.dtype).eps
-    scale = jnp.abs(jnp.trace(P)) / P.shape[-1]
-    return eps * scale + eps * eps
-
-
-def _chol_jittered(P, jitter):
-    """Cholesky factor of ``P + jitter I`` for a symmetric positive semi-definite ``P``."""
-    n = P.shape[-1]
-    A = symmetrize(P) + jitter * jnp.eye(n, dtype=P.dtype)
-    return _chol3(A, jitter) if n == 3 else cholesky(A)
 
 
 def _is_int(x) -> bool:
