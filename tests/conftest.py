@@ -60,8 +60,8 @@ def pytest_configure(config):
     milliseconds. Both tiers compile at LLVM's optimisation level 0
     (``--xla_backend_optimization_level=0``): XLA's passes and the optimised HLO are those of the
     default level. The default tier also generates its fused loops with XLA's legacy emitters
-    (``--xla_cpu_use_fusion_emitters=false``), which compile in half the time; the fusion of
-    its HLO differs, not the arithmetic. `test_xla.py` checks that both settings give XLA's
+    (``--xla_cpu_use_fusion_emitters=false``), which compile in half the time; its HLO is
+    fused differently, and the results agree to rounding. `test_xla.py` checks that both settings give XLA's
     default numbers (to 1e-10) for vmapped filter runs and, in the slow tier, their gradient,
     and its memory checks compile with the fusion emitters, as a user's program does.
     ``JAXSLAM_TEST_XLA_DEFAULTS=1`` runs the tests at XLA's defaults. The flags are set in the
