@@ -190,7 +190,7 @@ class FastSLAM(AbstractFilter):
             )
         if proposal is None:
             version = 2 if version is None else version
-            if isinstance(version, bool) or version not in PROPOSALS:
+            if isinstance(version, bool) or not any(version == v for v in PROPOSALS):
                 raise ValueError(f"FastSLAM: version must be 1 or 2, got {version!r}")
             proposal = PROPOSALS[version]()
         elif not isinstance(proposal, AbstractProposal):
