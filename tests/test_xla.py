@@ -5,6 +5,7 @@ does not start JAX's backend). The tests' own fast-compile settings (`conftest.p
 what XLA's defaults do. And what XLA makes of the driver: a vmapped run reads the data in
 place, and a differentiated one calls no LAPACK kernel."""
 
+import os
 import subprocess
 import sys
 
@@ -63,6 +64,8 @@ def test_the_tests_xla_settings_compute_what_xlas_defaults_do(what):
     XLA's default level 3."""
     if jax.default_backend() != "cpu":
         pytest.skip("XLA:CPU's settings")
+    if os.environ.get("JAXSLAM_TEST_XLA_DEFAULTS") != "1":  # the settings compared are in force
+        assert "--xla_backend_optimization_level=0" in os.environ.get("XLA_FLAGS", "")
     wp, lm = js.scenarios.loop_geometry(num_waypoints=9, num_landmarks=12, semi_axes=(40.0, 28.0))
     scn = js.Scenario.from_dict({**js.scenarios.loop().config, "landmarks": lm, "waypoints": wp})
     filt = js.EKFSLAM.from_scenario(scn, association="nn")

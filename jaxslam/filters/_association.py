@@ -171,11 +171,7 @@ class _Gated(AbstractAssociation):
     gate_new: float = eqx.field(static=True)
 
     def __check_init__(self):
-        if not 0 <= self.gate_accept <= self.gate_new:
-            raise ValueError(
-                f"{type(self).__name__}: need 0 <= gate_accept <= gate_new, got "
-                f"{self.gate_accept}, {self.gate_new}"
-            )
+        _check_gates(type(self).__name__, self.gate_accept, self.gate_new)
 
 
 class NearestNeighbour(_Gated):
@@ -223,6 +219,28 @@ ASSOCIATIONS = {"known": Known, "nn": NearestNeighbour, "jcbb": JCBB}
 """The association strategies by name (the filters' ``association`` option)."""
 
 
+def scenario_defaults(scenario, capacity: int | None, kwargs: dict) -> int:
+    """For a filter's `from_scenario`: the scenario's gates go into `kwargs` (unless the
+    association is an object, whose gates are its own), and the capacity is returned:
+    `capacity`, else the number of landmarks with known association (slot = id) or twice that
+    (nearest neighbour may map spurious landmarks: headroom)."""
+    association = kwargs.get("association", "nn")
+    if not isinstance(association, AbstractAssociation):
+        kwargs.setdefault("gate_accept", scenario.params["gate_accept"])
+        kwargs.setdefault("gate_new", scenario.params["gate_new"])
+    if capacity is not None:
+        return capacity
+    known = association == "known" or isinstance(association, Known)
+    return scenario.num_landmarks * (1 if known else 2)
+
+
+def _check_gates(owner: str, gate_accept, gate_new) -> None:
+    if not 0 <= gate_accept <= gate_new:
+        raise ValueError(
+            f"{owner}: need 0 <= gate_accept <= gate_new, got {gate_accept}, {gate_new}"
+        )
+
+
 def make_association(
     owner: str,
     association: AbstractAssociation | str,
@@ -243,9 +261,8 @@ def make_association(
             )
         strategy = association
     elif isinstance(association, str) and association in allowed:
-        ga, gn = gates.get("gate_accept", 4.0), gates.get("gate_new", 25.0)
-        if not 0 <= ga <= gn:  # checked for every name (`from_scenario` passes its gates)
-            raise ValueError(f"{owner}: need 0 <= gate_accept <= gate_new, got {ga}, {gn}")
+        # checked for every name, known too (`from_scenario` passes the scenario's gates)
+        _check_gates(owner, gates.get("gate_accept", 4.0), gates.get("gate_new", 25.0))
         cls = ASSOCIATIONS[association]
         strategy = cls(**gates) if issubclass(cls, _Gated) else cls()  # known: no gates
     else:

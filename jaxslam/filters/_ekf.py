@@ -24,10 +24,10 @@ from ._association import (
     DROPPED,
     NEW,
     AbstractAssociation,
-    Known,
     expected_association,
     individual_compatibility,
     make_association,
+    scenario_defaults,
 )
 from ._base import AbstractFilter, batch_max
 from ._linearization import (
@@ -357,15 +357,8 @@ class EKFSLAM(AbstractFilter):
         p = scenario.params
         if kwargs.get("linearization") == "ideal":
             kwargs.setdefault("truth", IdealTruth.from_scenario(scenario))
-        if not isinstance(kwargs.get("association"), AbstractAssociation):
-            kwargs.setdefault("gate_accept", p["gate_accept"])
-            kwargs.setdefault("gate_new", p["gate_new"])
         kwargs.setdefault("heading_std", math.radians(p["sigma_heading_deg"]))
-        if capacity is None:  # nearest neighbour may map spurious landmarks: leave headroom
-            n = scenario.num_landmarks
-            known = kwargs.get("association", "nn") == "known"
-            capacity = n if known or isinstance(kwargs.get("association"), Known) else 2 * n
-        cap = capacity
+        cap = scenario_defaults(scenario, capacity, kwargs)
         return cls(scenario.motion_model(), scenario.sensor(), cap, **kwargs)
 
     # -- the triple ---------------------------------------------------------------------------

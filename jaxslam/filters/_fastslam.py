@@ -21,13 +21,14 @@ from ._association import (
     DROPPED,
     NEW,
     AbstractAssociation,
-    Known,
     expected_association,
     individual_compatibility,
     make_association,
+    scenario_defaults,
 )
 from ._base import AbstractFilter
 from ._proposal import (
+    _LOG_2PI,
     PROPOSALS,
     AbstractProposal,
     _chol_jittered,
@@ -36,8 +37,6 @@ from ._proposal import (
     _wrap_diff,
 )
 from ._resampling import RESAMPLERS, effective_sample_size, normalise_log_weights
-
-_LOG_2PI = math.log(2 * math.pi)
 
 
 class FastSLAMState(eqx.Module):
@@ -239,15 +238,7 @@ class FastSLAM(AbstractFilter):
         """The filter the reference simulator runs on `scenario` (its vehicle, sensor and gates);
         capacity defaults to the number of landmarks (known association) or twice that
         (nearest neighbour). Other keywords go to `FastSLAM`."""
-        p = scenario.params
-        if not isinstance(kwargs.get("association"), AbstractAssociation):
-            kwargs.setdefault("gate_accept", p["gate_accept"])
-            kwargs.setdefault("gate_new", p["gate_new"])
-        if capacity is None:  # nearest neighbour may map spurious landmarks: leave headroom
-            n = scenario.num_landmarks
-            known = kwargs.get("association", "nn") == "known"
-            capacity = n if known or isinstance(kwargs.get("association"), Known) else 2 * n
-        cap = capacity
+        cap = scenario_defaults(scenario, capacity, kwargs)
         return cls(scenario.motion_model(), scenario.sensor(), cap, **kwargs)
 
     @property

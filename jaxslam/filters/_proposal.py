@@ -34,13 +34,12 @@ class AbstractProposal(eqx.Module):
     observation's innovation covariance carries, and how the update draws the pose."""
 
     version: ClassVar[int]
-    samples_in_predict: ClassVar[bool] = False
 
     @abc.abstractmethod
     def predict(self, motion, poses, pose_covs, Q, controls, dt, key, num_particles):
         """The particles' poses ``(P, 3)`` and pose covariances ``(P, 3, 3)`` after an epoch's
         control steps (`controls` ``(S, c)``, `dt` ``(S,)``); `key`: for a proposal that
-        samples here (`samples_in_predict`)."""
+        samples here (FastSLAM 1.0)."""
 
     def innovation_covariance(self, S, Hv, pose_cov):
         """A re-observed landmark's innovation covariance given its map part
@@ -59,7 +58,6 @@ class MotionProposal(AbstractProposal):
     """FastSLAM 1.0: the motion model is the proposal."""
 
     version: ClassVar[int] = 1
-    samples_in_predict: ClassVar[bool] = True
 
     def predict(self, motion, poses, pose_covs, Q, controls, dt, key, num_particles):
         if key is None:
