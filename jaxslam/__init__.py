@@ -48,6 +48,7 @@ from .models import (
     NoiseParams as NoiseParams,
     RangeBearing as RangeBearing,
     RangeBias as RangeBias,
+    SpeedCalibration as SpeedCalibration,
     SteeringBias as SteeringBias,
     Unicycle as Unicycle,
 )

@@ -37,6 +37,9 @@ class Relative(AbstractObservationModel):
     def visible(self, pose, landmarks):
         return jnp.ones(landmarks.shape[0], bool)
 
+    def footprint(self):
+        return 100.0 * 100.0  # a 100 m x 100 m field
+
 
 def linear_problem(
     K: int,

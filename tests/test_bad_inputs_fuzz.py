@@ -998,7 +998,7 @@ CLI_CASES = {  # id -> (argv, expected in the message: a file basename or option
     ),
     "tune-log-solver-unknown": ([*TL, "--solver", "adam"], Expect(text=("--solver",))),
     "tune-log-association-unknown": (
-        [*TL, "--association", "jcbb"],
+        [*TL, "--association", "ekf"],
         Expect(text=("--association",)),
     ),
     "tune-log-loss-pose": ([*TL, "--loss", "pose"], Expect(text=("--loss",))),

@@ -43,6 +43,8 @@ def params0(filt, scenario):
         wheelbase=4.2,
         steering_bias=np.deg2rad(0.2),
         range_bias=0.01,
+        speed_scale=1.02,
+        speed_bias=0.05,
     )
 
 
@@ -57,11 +59,12 @@ def central_differences(f, x, h):
 
 @pytest.mark.parametrize("association", ["known", pytest.param("nn", marks=pytest.mark.slow)])
 def test_gradients_match_finite_differences(scenario, data, association):
-    """d(nll, pose, nees)/d(log-sigmas, wheelbase, steering bias, range bias), reverse mode
+    """d(nll, pose, nees)/d(log-sigmas, wheelbase, steering and range bias, speed scale and
+    offset), reverse mode
     through the checkpointed scan, against central differences (1e-6 relative, float64)."""
     filt = js.EKFSLAM.from_scenario(scenario, capacity=CAPACITY, association=association)
     x0, unravel = jax.flatten_util.ravel_pytree(params0(filt, scenario))
-    assert x0.shape == (7,)
+    assert x0.shape == (9,)
 
     def losses(x):
         p = unravel(x)

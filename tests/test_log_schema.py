@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxslam.data import Log, LogConfig, read_log, read_log_config, write_log
-from jaxslam.data._log_config import SCHEMA, Section
+from jaxslam.data._log_config import SCHEMA, UNCALIBRATED, Section
 from jaxslam.models import (
     AbstractMotionModel,
     AcfrUte,
@@ -49,6 +49,12 @@ FULL = {
         "max_range": 30.0,
         "gate_accept": 3.0,
         "gate_new": 20.0,
+    },
+    "calibration": {
+        "speed_scale": 1.01,
+        "speed_bias": 0.02,
+        "steering_bias": 0.003,
+        "range_bias": -0.1,
     },
     "meta": {"source": "test"},
 }
@@ -205,7 +211,8 @@ def test_a_registered_model_is_read_from_a_log_by_its_name(toy, tmp_path):
     assert cfg.motion == "toy_drift" and cfg.control_columns == ("v", "omega")
     model = cfg.base_motion_model()
     assert isinstance(model, toy) and (model.gain, model.lag) == (2.0, 0.5)
-    assert cfg.motion_model().model == model
+    assert cfg.motion_model().model.model.model == model  # inside FULL's calibration
+    assert cfg.replace(**UNCALIBRATED).motion_model().model == model
     assert config_from(toy_json(), tmp_path).motion_params == {"gain": 1.0, "lag": 0.5}
     with pytest.raises(ValueError, match="motion.lag: missing \\(required by 'toy_drift'\\)"):
         config_from({**toy_json(), "motion": {"model": "toy_drift"}}, tmp_path)
@@ -253,7 +260,10 @@ def test_sections_list_known_keys_as_before():
     known = {p: s.known() for p, s, _ in sections()}
     assert known["noise"] == "nominal_dt, control, observation"
     assert known["initial_pose"] == "t, pose, std"
-    assert known[""] == "filter, format, initial_pose, meta, motion, noise, sensor, version"
+    assert known[""] == (
+        "calibration, filter, format, initial_pose, meta, motion, noise, sensor, version"
+    )
+    assert known["calibration"] == "speed_scale, speed_bias, steering_bias, range_bias"
     assert known["sensor"] == str(
         sorted(["bearing_offset", "field_of_view", "half_fov", "max_range", "min_range", "model"])
     )

@@ -25,6 +25,9 @@ from ..models import (
     LoggedMotionModel,
     NoiseParams,
     RangeBearing,
+    RangeBias,
+    SpeedCalibration,
+    SteeringBias,
     WhiteControlNoise,
     motion_model_registry,
 )
@@ -36,6 +39,8 @@ MAX_CAPACITY = 100_000
 """The most landmark slots a ``log.json`` may ask for (an EKF covariance of 80 GB)."""
 MAX_STEPS = 100_000
 """The most control steps per epoch a ``log.json`` may ask for."""
+UNCALIBRATED = {"speed_scale": 1.0, "speed_bias": 0.0, "steering_bias": 0.0, "range_bias": 0.0}
+"""The ``calibration`` section's keys and their defaults (no calibration)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +78,12 @@ class LogConfig:
       ``gate_accept``, ``gate_new``, ``max_steps`` and ``max_dt`` (`log_epochs`) and
       ``min_range`` / ``max_range``: use only the observations in that range (e.g. to leave
       out far, noisy detections).
+    - `calibration` (optional; `jaxslam tune` writes it): systematic errors of the controls
+      and observations, undone by the models (`jaxslam.models.SpeedCalibration`,
+      `SteeringBias`, `RangeBias`): ``speed_scale`` and ``speed_bias`` (``v_logged =
+      speed_scale v + speed_bias``), ``steering_bias`` (rad, added to the second control:
+      steering angle or turn rate) and ``range_bias`` (m, added to the ranges). Defaults 1, 0,
+      0, 0 (none); left out of the file while at their defaults.
 
     The keys, their checks and defaults are declared in `SCHEMA`.
     """
@@ -91,6 +102,10 @@ class LogConfig:
     initial_time: float | None = None
     filter: dict[str, Any] = dataclasses.field(default_factory=dict)
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+    speed_scale: float = 1.0
+    speed_bias: float = 0.0
+    steering_bias: float = 0.0
+    range_bias: float = 0.0
 
     def __post_init__(self):
         models = motion_model_registry()
@@ -120,12 +135,31 @@ class LogConfig:
         """The motion model itself (control noise per step, as in the simulator)."""
         return self.logged_motion.from_params(self.motion_params)
 
-    def motion_model(self) -> WhiteControlNoise:
-        """The motion model with its control noise scaled to each step's length."""
-        return WhiteControlNoise(self.base_motion_model(), self.nominal_dt)
+    @property
+    def calibrated(self) -> bool:
+        """Whether the `calibration` section sets anything."""
+        return self.calibration != UNCALIBRATED
 
-    def sensor(self) -> RangeBearing:
-        return RangeBearing(self.max_range, self.half_fov)
+    @property
+    def calibration(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in UNCALIBRATED}
+
+    def motion_model(self) -> AbstractMotionModel:
+        """The motion model with its control noise scaled to each step's length, and the
+        speed and steering calibration undone (`SpeedCalibration`, `SteeringBias`) where the
+        log has one."""
+        model = self.base_motion_model()
+        if (self.speed_scale, self.speed_bias) != (1.0, 0.0):
+            model = SpeedCalibration(model, self.speed_scale, self.speed_bias)
+        if self.steering_bias != 0.0:
+            model = SteeringBias(model, self.steering_bias)
+        return WhiteControlNoise(model, self.nominal_dt)
+
+    def sensor(self) -> RangeBearing | RangeBias:
+        """The range-bearing sensor, its range bias undone (`RangeBias`) where the log has
+        one."""
+        sensor = RangeBearing(self.max_range, self.half_fov)
+        return sensor if self.range_bias == 0.0 else RangeBias(sensor, self.range_bias)
 
     def noise(self) -> NoiseParams:
         return NoiseParams.from_std(control=list(self.control_std), obs=list(self.obs_std))
@@ -220,12 +254,15 @@ class Section:
       the order of `listed`, default the keys').
     - `keep_raw`: the section's `LogConfig` field (its key's `field`) holds the object as
       given, once its keys are checked (``filter``: settings for whoever replays the log).
+    - `omit_default`: `LogConfig.to_dict` leaves the section out while every key is at its
+      default (``calibration``).
     """
 
     keys: tuple[Key, ...]
     listing: str = "list"
     listed: tuple[str, ...] | None = None
     keep_raw: bool = False
+    omit_default: bool = False
 
     def allowed(self) -> set[str]:
         return {k.name for k in self.keys} | {k.alias[0] for k in self.keys if k.alias}
@@ -290,7 +327,12 @@ class Section:
         d: dict[str, Any] = {}
         for key in self.keys:
             if key.section is not None and not key.section.keep_raw:
-                d[key.name] = key.section.written(cfg)
+                sub = key.section.written(cfg)
+                if key.section.omit_default and all(
+                    sub.get(k.name) == k.default for k in key.section.keys
+                ):
+                    continue
+                d[key.name] = sub
             elif key.write is None:
                 continue
             elif key.field is None:
@@ -600,6 +642,16 @@ FILTER = Section(
     ),
     keep_raw=True,
 )
+CALIBRATION = Section(
+    keys=(
+        Key("speed_scale", number(positive=True), default=1.0, field="speed_scale"),
+        Key("speed_bias", number(), default=0.0, field="speed_bias"),
+        Key("steering_bias", number(), default=0.0, field="steering_bias"),
+        Key("range_bias", number(), default=0.0, field="range_bias"),
+    ),
+    listing="table",
+    omit_default=True,
+)
 _SECTION = {"default": REQUIRED, "missing": "missing (required section)", "null_is_absent": True}
 _OPTIONAL_SECTION = {"default": {}, "null_is_absent": True}
 SCHEMA = Section(
@@ -617,6 +669,7 @@ SCHEMA = Section(
             write=lambda v, cfg: dict(v),
             **_OPTIONAL_SECTION,
         ),
+        Key("calibration", section=CALIBRATION, **_OPTIONAL_SECTION),
         Key("meta", _object, default={}, field="meta", write=_as_given),
     ),
     listing="names",

@@ -15,6 +15,7 @@ from ._association import (
     dense_ids as dense_ids,
     expected_association as expected_association,
     individual_compatibility as individual_compatibility,
+    mixture_loglik as mixture_loglik,
     nearest_neighbour as nearest_neighbour,
     original_ids as original_ids,
 )

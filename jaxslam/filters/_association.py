@@ -16,6 +16,8 @@ held fixed for gradients.
 from __future__ import annotations
 
 import abc
+import dataclasses
+import math
 from typing import ClassVar
 
 import equinox as eqx
@@ -77,6 +79,27 @@ def nearest_neighbour(
     return jnp.where(valid, decision, INVALID).astype(jnp.int32)
 
 
+def mixture_loglik(
+    nd: Float[Array, "M N"],
+    active: Bool[Array, " N"],
+    valid: Bool[Array, " M"],
+    log_clutter: Float[Array, ""] | float,
+    obs_dim: int,
+) -> Float[Array, ""]:
+    """The log density of every valid observation of a scan under the predicted map, summed:
+    ``sum_m log(kappa + sum_j N(z_m; zhat_j, S_j))`` over the mapped landmarks ``j``, where
+    ``kappa = exp(log_clutter)`` is the density of an observation no mapped landmark explains
+    (a new landmark or clutter). `nd` is `individual_compatibility`'s ``NIS + ln det S``, so
+    ``log N = -nd/2 - obs_dim/2 ln(2 pi)``. Smooth in the noise: every landmark enters with
+    its weight (the gates are implicit: a pairing at NIS 25 weighs ``e^-12.5``)."""
+    on = active[None, :]
+    logn = -0.5 * jnp.where(on, nd, 0.0) - 0.5 * obs_dim * math.log(2 * math.pi)
+    logn = jnp.where(on, logn, -jnp.inf)  # double where: no NaN from unused slots' values
+    clutter = jnp.broadcast_to(jnp.asarray(log_clutter, logn.dtype), logn.shape[:1] + (1,))
+    per_obs = jax.nn.logsumexp(jnp.concatenate([logn, clutter], axis=1), axis=1)
+    return jnp.sum(jnp.where(valid, per_obs, 0.0))
+
+
 def expected_association(
     active: Bool[Array, " N"],
     slot_id: Int[Array, " N"],
@@ -100,12 +123,56 @@ class AbstractAssociation(eqx.Module):
     leading blocks). Two class attributes declare what a strategy reads, so that a filter
     computes only that: `needs_compatibility` (the ``(M, N)`` NIS matrix of every observation
     against every slot, `individual_compatibility`) and `needs_joint` (the joint covariance of
-    the map, which only EKF-SLAM has).
+    the map, which only EKF-SLAM has). `scan_loglik` is the strategy's likelihood of all the
+    observations of a scan (what tuning maximises; the default suits any strategy).
     """
 
     name: ClassVar[str]
     needs_compatibility: ClassVar[bool] = True
     needs_joint: ClassVar[bool] = False
+
+    def log_clutter(self, sensor) -> Float[Array, ""] | float | None:
+        """``log kappa``: the log density of an observation that no mapped landmark explains
+        (a new landmark or clutter): the strategy's `clutter_density` if it has one, else
+        uniform over the sensor's footprint (``-log sensor.footprint()``); ``None`` where
+        neither is defined."""
+        density = getattr(self, "clutter_density", None)
+        if density is not None:
+            return math.log(density)
+        footprint = sensor.footprint()
+        return None if footprint is None else -jnp.log(footprint)  # may be traced
+
+    def with_likelihood_gate(self, gate: float) -> AbstractAssociation:
+        """This strategy with its gates at least `gate` (a gated strategy; others return
+        themselves), for evaluating the likelihood (`jaxslam.tuning.innovation_nll`)."""
+        return self
+
+    def scan_loglik(
+        self,
+        sensor,
+        loglik: Float[Array, ""],
+        assoc: Int[Array, " M"],
+        valid: Bool[Array, " M"],
+        active: Bool[Array, " N"],
+        nd: Float[Array, "M N"],
+    ) -> Float[Array, ""]:
+        """The log-likelihood of *all* the scan's valid observations under this association
+        model, at the predicted state, for tuning (`jaxslam.tuning.innovation_nll`).
+        `loglik`: the filter's joint innovation log-likelihood of the observations it updated
+        with; `assoc`: the decisions (before augmentation: `NEW` marks the new landmarks);
+        `nd`: `individual_compatibility`'s normalised distances.
+
+        The default: `loglik`, times, for each valid observation not updated (discarded, new,
+        dropped), the mixture of `mixture_loglik`: the Gaussian density of every mapped
+        landmark plus ``kappa`` (`log_clutter`), the density of a new landmark or clutter. No
+        observation drops out of it, so shrinking the noise cannot "explain" the data better
+        by gating more of it away. NaN where ``kappa`` is undefined (`log_clutter` is
+        ``None``; `jaxslam.tuning.innovation_nll` refuses such a filter by name)."""
+        log_k = self.log_clutter(sensor)
+        if log_k is None:
+            return jnp.full_like(loglik, jnp.nan)
+        rest = valid & (assoc < 0)  # discarded, new or dropped: no update explains them
+        return loglik + mixture_loglik(nd, active, rest, log_k, sensor.obs_dim)
 
     @abc.abstractmethod
     def associate(
@@ -144,6 +211,20 @@ class Known(AbstractAssociation):
 
     name: ClassVar[str] = "known"
     needs_compatibility: ClassVar[bool] = False
+    clutter_density: float | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        _check_density(type(self).__name__, self.clutter_density)
+
+    def scan_loglik(self, sensor, loglik, assoc, valid, active, nd):
+        """The joint innovation density of the re-observations (the ids fix the association)
+        times ``kappa`` for each first sighting (a constant, left out where ``kappa`` is
+        undefined: the noise does not enter it)."""
+        log_k = self.log_clutter(sensor)
+        if log_k is None:
+            return loglik
+        n_new = jnp.sum(valid & (assoc < 0)).astype(loglik.dtype)
+        return loglik + n_new * log_k
 
     def associate(self, sensor, z, valid, ids, active, nis, nd, joint=None):
         N = active.shape[0]
@@ -165,13 +246,25 @@ class Known(AbstractAssociation):
 class _Gated(AbstractAssociation):
     """A strategy with the reference simulator's NIS gates: a pairing is compatible if its NIS
     is below `gate_accept`; an observation starts a new landmark only if its smallest NIS
-    exceeds `gate_new` (or the map is empty); in between it is `DISCARDED`."""
+    exceeds `gate_new` (or the map is empty); in between it is `DISCARDED`.
+
+    Its likelihood of all observations is `AbstractAssociation.scan_loglik`'s, with
+    ``kappa`` = `clutter_density` (default ``1 / sensor.footprint()``: uniform over the
+    sensor's range and field of view); for tuning, `with_likelihood_gate` widens its gates.
+    """
 
     gate_accept: float = eqx.field(static=True)
     gate_new: float = eqx.field(static=True)
+    clutter_density: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         _check_gates(type(self).__name__, self.gate_accept, self.gate_new)
+        _check_density(type(self).__name__, self.clutter_density)
+
+    def with_likelihood_gate(self, gate):
+        return dataclasses.replace(
+            self, gate_accept=max(self.gate_accept, gate), gate_new=max(self.gate_new, gate)
+        )
 
 
 class NearestNeighbour(_Gated):
@@ -232,6 +325,11 @@ def scenario_defaults(scenario, capacity: int | None, kwargs: dict) -> int:
         return capacity
     known = association == "known" or isinstance(association, Known)
     return scenario.num_landmarks * (1 if known else 2)
+
+
+def _check_density(owner: str, density) -> None:
+    if density is not None and not (math.isfinite(density) and density > 0):
+        raise ValueError(f"{owner}: clutter_density must be finite and > 0, got {density}")
 
 
 def _check_gates(owner: str, gate_accept, gate_new) -> None:

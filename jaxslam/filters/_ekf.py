@@ -157,6 +157,10 @@ class EKFInfo(eqx.Module):
     - `expected` ``(M,)``: the decision the true ids imply (the slot holding the observation's
       landmark, or `NEW`), for scoring data association;
     - `loglik`: ``log N(nu; 0, S)`` of the epoch's joint update (the innovation likelihood);
+    - `scan_loglik`: the log-likelihood of *all* the scan's valid observations under the
+      association model (`AbstractAssociation.scan_loglik`): known ids, `loglik` plus the
+      new-landmark density of each first sighting; gated association, the mixture of every
+      mapped landmark and the new-landmark/clutter density (what tuning maximises);
     - `whitened` ``(M, 2)``: the whitened innovations ``L^-1 nu`` (``S = L L^T``, rows in
       observation-slot order), 0 where not updated: ``sum(whitened**2)`` is the epoch's joint
       NIS and ``loglik = -sum(whitened**2)/2 - sum(log diag L) - n_updated log(2 pi)``. In batch
@@ -169,6 +173,7 @@ class EKFInfo(eqx.Module):
     expected: Int[Array, " M"]
     loglik: Float[Array, ""]
     whitened: Float[Array, "M 2"]
+    scan_loglik: Float[Array, ""]
 
 
 class EKFSLAM(AbstractFilter):
@@ -586,13 +591,23 @@ class EKFSLAM(AbstractFilter):
                 seq, (state.mean, state.cov, zero), (jsafe, z, upd)
             )
         state = eqx.tree_at(lambda s: (s.mean, s.cov), state, (mean, cov))
+        scan_ll = self.association.scan_loglik(
+            self.sensor, loglik, assoc, valid, state.active, nd_all
+        )
 
         # 3. Augment the new landmarks, in slot order.
         # Known ids outside the capacity are dropped observations too: count them.
         n_out = jnp.sum(assoc == DROPPED).astype(state.dropped.dtype)
         state = eqx.tree_at(lambda s_: s_.dropped, state, state.dropped + n_out)
         state, assoc = self._augment(state, z, assoc, meas.ids, R, points)
-        info = EKFInfo(nis=nis, assoc=assoc, expected=expected, loglik=loglik, whitened=white)
+        info = EKFInfo(
+            nis=nis,
+            assoc=assoc,
+            expected=expected,
+            loglik=loglik,
+            whitened=white,
+            scan_loglik=scan_ll,
+        )
         return state, info
 
     # -- read-outs ----------------------------------------------------------------------------

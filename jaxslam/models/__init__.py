@@ -18,6 +18,10 @@ from ._unicycle import Unicycle as Unicycle
 
 # isort: split
 from ._acfr import AcfrUte as AcfrUte, WhiteControlNoise as WhiteControlNoise
-from ._bias import RangeBias as RangeBias, SteeringBias as SteeringBias
+from ._bias import (
+    RangeBias as RangeBias,
+    SpeedCalibration as SpeedCalibration,
+    SteeringBias as SteeringBias,
+)
 from ._noise import NoiseParams as NoiseParams
 from ._range_bearing import RangeBearing as RangeBearing

@@ -159,6 +159,15 @@ class AbstractObservationModel(eqx.Module):
         """Whether each observation is well formed (default: finite)."""
         return jnp.all(jnp.isfinite(z), axis=-1)
 
+    def footprint(self) -> float | None:
+        """The volume of the measurement space the sensor's observations fill (a range-bearing
+        sensor: ``max_range * 2 half_fov``, in m rad). An observation that no mapped landmark
+        explains (a new landmark, or clutter) has the uniform density ``1 / footprint`` in
+        the likelihood of all observations (`jaxslam.filters.AbstractAssociation.scan_loglik`).
+        Default ``None``: no natural footprint; the association's `clutter_density` then says
+        the density (tuning a gated association needs one or the other)."""
+        return None
+
     def jacobians(
         self, pose: Float[Array, 3], landmark: Float[Array, 2]
     ) -> tuple[Float[Array, "o 3"], Float[Array, "o 2"]]:

@@ -50,6 +50,52 @@ class SteeringBias(AbstractMotionModel):
         return self.model.jacobians(pose, self._correct(control), dt)
 
 
+class SpeedCalibration(AbstractMotionModel):
+    """A two-control motion model whose first control (the speed) is measured with a scale
+    error and an offset: the model is ``f(pose, ((v - bias) / scale, c_2), dt)``.
+
+    The data convention is ``v_measured = scale v_true + bias + noise`` (odometry: a wrong
+    wheel radius is a scale, an encoder offset a bias); `bias` in the speed's units. The
+    control noise stays on the measured speed, so its Jacobian carries ``1 / scale``.
+    """
+
+    model: AbstractMotionModel
+    scale: Float[Array, ""]
+    bias: Float[Array, ""]
+    control_dim: ClassVar[int] = 2
+
+    def __init__(self, model: AbstractMotionModel, scale: ArrayLike = 1.0, bias: ArrayLike = 0.0):
+        """**Arguments:**
+
+        - `model`: the wrapped motion model (two controls, the first one the speed).
+        - `scale`: the speed's scale factor (1: none).
+        - `bias`: the speed offset (0: none).
+        """
+        if model.control_dim != 2:
+            raise ValueError(
+                f"SpeedCalibration: the model must take 2 controls, {type(model).__name__} "
+                f"takes {model.control_dim}"
+            )
+        self.model = model
+        self.scale = jnp.asarray(scale, dtype=float)
+        self.bias = jnp.asarray(bias, dtype=float)
+
+    @property
+    def rigid(self) -> bool:  # type: ignore[override]
+        return self.model.rigid  # a rescaled speed moves the vehicle as the model does
+
+    def _correct(self, control):
+        s, b = self.scale.astype(control.dtype), self.bias.astype(control.dtype)
+        return control.at[0].set((control[0] - b) / s)
+
+    def __call__(self, pose, control, dt):
+        return self.model(pose, self._correct(control), dt)
+
+    def jacobians(self, pose, control, dt):
+        Fx, Fu = self.model.jacobians(pose, self._correct(control), dt)
+        return Fx, Fu.at[:, 0].divide(self.scale.astype(Fu.dtype))
+
+
 class RangeBias(AbstractObservationModel):
     """A range-bearing sensor whose ranges carry a constant offset: ``h = h_0 + (bias, 0)``.
 
@@ -92,3 +138,6 @@ class RangeBias(AbstractObservationModel):
 
     def is_valid(self, z):
         return self.sensor.is_valid(z)
+
+    def footprint(self):
+        return self.sensor.footprint()

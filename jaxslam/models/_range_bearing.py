@@ -43,6 +43,9 @@ class RangeBearing(AbstractObservationModel):
     def is_valid(self, z):
         return jnp.all(jnp.isfinite(z), axis=-1) & (z[..., 0] >= 0)
 
+    def footprint(self):
+        return self.max_range * 2.0 * self.half_fov
+
     def residual(self, z, z_pred):
         nu = z - z_pred
         return nu.at[..., 1].set(wrap_angle(nu[..., 1]))

@@ -30,6 +30,24 @@ from ._params import ModelParams, _resolve_spec
 
 
 @dataclasses.dataclass(frozen=True)
+class FitStep:
+    """What `fit` reports after each solver step (its `progress` callback).
+
+    - `step`: steps taken (1-based); `loss`: the loss at the current (last accepted) iterate,
+      in the loss's own units; `grad_norm`: the Euclidean norm of the gradient of the
+      objective the solver sees (the loss per observation for ``"nll"``), w.r.t. the tuned
+      leaves, at that iterate (NaN where the solver keeps none); `params`: the current
+      `ModelParams`; `seconds`: since the fit began.
+    """
+
+    step: int
+    loss: float
+    grad_norm: float
+    params: ModelParams
+    seconds: float
+
+
+@dataclasses.dataclass(frozen=True)
 class FitResult:
     """The outcome of `fit`.
 
@@ -122,7 +140,20 @@ def _solver_step(solver, y, args, options, state):
     # The loss at the accepted iterate `y` (optimistix's quasi-Newton and Gauss-Newton states
     # keep it as `state.aux`; otherwise evaluate it).
     current = state.aux if hasattr(state, "aux") else _evaluate(y, args)[1]
-    return y, state, aux, current, done, result
+    return y, state, aux, current, _grad_norm(state), done, result
+
+
+def _grad_norm(state):
+    """The gradient norm at the solver's current iterate, from its state (NaN if none)."""
+    f_info = getattr(state, "f_info", None)
+    if hasattr(f_info, "compute_grad"):  # least squares: J^T r
+        g = f_info.compute_grad()
+    else:
+        g = getattr(f_info, "grad", None)
+    leaves = jax.tree.leaves(g)
+    if not leaves:
+        return jnp.asarray(jnp.nan)
+    return jnp.sqrt(sum(jnp.sum(jnp.square(a)) for a in leaves))
 
 
 @filter_jit
@@ -145,7 +176,7 @@ def fit(
     checkpoint_every: int | tuple[int, ...] | None | str = "auto",
     heading_weight: float = 1.0,
     options: dict[str, Any] | None = None,
-    progress: Callable[[int, float], None] | None = None,
+    progress: Callable[[FitStep], None] | None = None,
 ) -> FitResult:
     """Fit filter parameters to a batch of runs by gradient-based optimisation.
 
@@ -164,7 +195,9 @@ def fit(
       only ``loss="nll"``), one run or a batch with a leading run axis.
     - `loss`: ``"nll"`` (`innovation_nll`, no ground truth needed), ``"pose"`` (`pose_loss`),
       ``"nees"`` (`nees_loss`), or a callable ``loss(filter, params, data)`` returning a scalar
-      (a residual vector for least-squares solvers). With a least-squares solver, ``"nll"``
+      (a residual vector for least-squares solvers), used as it is: give it a scale of order
+      one (a mean, or a sum over the observations divided by their number), since the
+      solver's tolerances and first step are absolute. With a least-squares solver, ``"nll"``
       uses the whitened innovations of `innovation_residuals`.
     - `tune`: which leaves of the parameters to fit: a boolean filter spec as for
       `equinox.partition` (see `tune_spec`), or a ``where`` function as for `equinox.tree_at`
@@ -185,7 +218,8 @@ def fit(
       rematerialise and is not available for a run set up for reverse mode).
     - `heading_weight`: for ``loss="pose"``.
     - `options`: passed to the solver (e.g. ``{"autodiff_mode": "fwd"}``).
-    - `progress`: called as ``progress(step, loss)`` after every step.
+    - `progress`: called as ``progress(FitStep(...))`` after every step (step, loss,
+      gradient norm, current parameters, seconds).
 
     **Returns:** a `FitResult`.
     """
@@ -246,14 +280,17 @@ def fit(
     first_step_seconds = float("nan")
     while steps < max_steps:
         t0 = time.perf_counter()
-        y, state, aux, current, done_a, result = _solver_step(solver, y, args, options, state)
+        y, state, aux, current, gnorm, done_a, result = _solver_step(
+            solver, y, args, options, state
+        )
         steps += 1
         done = bool(done_a)
         if steps == 1:
             first_step_seconds = time.perf_counter() - t0
         history.append(float(current))
         if progress is not None:
-            progress(steps, history[-1])
+            now = time.perf_counter() - t_start
+            progress(FitStep(steps, history[-1], float(gnorm), eqx.combine(y, frozen), now))
         if done or result != optx.RESULTS.successful:
             break
     if not done and result == optx.RESULTS.successful:

@@ -12,7 +12,7 @@ from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from ..filters import EKFSLAM
 from ..models import NoiseParams
-from ..models._bias import RangeBias, SteeringBias
+from ..models._bias import RangeBias, SpeedCalibration, SteeringBias
 
 
 class ModelParams(eqx.Module):
@@ -22,7 +22,9 @@ class ModelParams(eqx.Module):
     - `wheelbase`: the bicycle's wheelbase in metres (``None`` for models without one);
     - `steering_bias`: the constant steering offset of the controls (radians, see
       `SteeringBias`);
-    - `range_bias`: the constant range offset of the observations (metres, see `RangeBias`).
+    - `range_bias`: the constant range offset of the observations (metres, see `RangeBias`);
+    - `speed_scale`, `speed_bias`: the odometry's scale error and offset on the speed
+      (`SpeedCalibration`: ``v_measured = speed_scale v_true + speed_bias``).
 
     Choose the tuned leaves with an equinox filter spec (see `fit`).
     """
@@ -31,6 +33,8 @@ class ModelParams(eqx.Module):
     wheelbase: Float[Array, ""] | None
     steering_bias: Float[Array, ""]
     range_bias: Float[Array, ""]
+    speed_scale: Float[Array, ""]
+    speed_bias: Float[Array, ""]
 
     def __init__(
         self,
@@ -38,6 +42,8 @@ class ModelParams(eqx.Module):
         wheelbase: ArrayLike | None = None,
         steering_bias: ArrayLike = 0.0,
         range_bias: ArrayLike = 0.0,
+        speed_scale: ArrayLike = 1.0,
+        speed_bias: ArrayLike = 0.0,
     ):
         """**Arguments:** as the attributes (biases default to 0; `wheelbase` to ``None``:
         keep the filter's own)."""
@@ -45,6 +51,8 @@ class ModelParams(eqx.Module):
         self.wheelbase = None if wheelbase is None else jnp.asarray(wheelbase, dtype=float)
         self.steering_bias = jnp.asarray(steering_bias, dtype=float)
         self.range_bias = jnp.asarray(range_bias, dtype=float)
+        self.speed_scale = jnp.asarray(speed_scale, dtype=float)
+        self.speed_bias = jnp.asarray(speed_bias, dtype=float)
 
     @classmethod
     def from_filter(
@@ -60,8 +68,8 @@ class ModelParams(eqx.Module):
 
     def apply(self, filt: EKFSLAM) -> tuple[EKFSLAM, NoiseParams]:
         """The filter to run and its noise: `filt` with the wheelbase set and its models
-        wrapped in `SteeringBias` / `RangeBias` (always wrapped, so the structure, and hence
-        the compiled code, does not depend on the values)."""
+        wrapped in `SpeedCalibration`, `SteeringBias` and `RangeBias` (always wrapped, so the
+        structure, and hence the compiled code, does not depend on the values)."""
         motion = filt.motion
         if self.wheelbase is not None:
             if not hasattr(motion, "wheelbase"):
@@ -69,7 +77,9 @@ class ModelParams(eqx.Module):
                     f"ModelParams: {type(motion).__name__} has no wheelbase; use wheelbase=None"
                 )
             motion = eqx.tree_at(lambda m: m.wheelbase, motion, self.wheelbase)
-        motion = SteeringBias(motion, self.steering_bias)
+        motion = SteeringBias(
+            SpeedCalibration(motion, self.speed_scale, self.speed_bias), self.steering_bias
+        )
         sensor = RangeBias(filt.sensor, self.range_bias)
         return eqx.tree_at(lambda f: (f.motion, f.sensor), filt, (motion, sensor)), self.noise
 
@@ -80,6 +90,8 @@ class ModelParams(eqx.Module):
             "obs_std": np.asarray(self.noise.obs_std).tolist(),
             "steering_bias": float(self.steering_bias),
             "range_bias": float(self.range_bias),
+            "speed_scale": float(self.speed_scale),
+            "speed_bias": float(self.speed_bias),
         }
         if self.wheelbase is not None:
             d["wheelbase"] = float(self.wheelbase)
@@ -94,6 +106,8 @@ def tune_spec(
     wheelbase: bool = False,
     steering_bias: bool = False,
     range_bias: bool = False,
+    speed_scale: bool = False,
+    speed_bias: bool = False,
 ) -> ModelParams:
     """A boolean filter spec over `params` (``True``: tuned), for `fit`'s `tune` argument.
 
@@ -103,9 +117,19 @@ def tune_spec(
         raise ValueError("tune_spec: these parameters have no wheelbase to tune")
     spec = jax.tree.map(lambda _: False, params)
     spec = eqx.tree_at(
-        lambda p: (p.noise.log_control_std, p.noise.log_obs_std, p.steering_bias, p.range_bias),
+        lambda p: (
+            p.noise.log_control_std,
+            p.noise.log_obs_std,
+            p.steering_bias,
+            p.range_bias,
+            p.speed_scale,
+            p.speed_bias,
+        ),
         spec,
-        (bool(control_noise), bool(obs_noise), bool(steering_bias), bool(range_bias)),
+        tuple(
+            bool(x)
+            for x in (control_noise, obs_noise, steering_bias, range_bias, speed_scale, speed_bias)
+        ),
     )
     if params.wheelbase is not None:
         spec = eqx.tree_at(lambda p: p.wheelbase, spec, bool(wheelbase))
