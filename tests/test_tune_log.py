@@ -252,3 +252,48 @@ def test_the_cli_warns_and_fails_when_the_fit_is_worse_held_out(
     assert "--loss ate" in err
     assert main(["tune", str(sim_log), "--loss", "pose", "--out", str(tmp_path / "t")]) == 2
     assert "--loss must be one of nll, ate" in capsys.readouterr().err
+
+
+def test_position_nees_loss_is_the_numpy_log_score_and_its_gradient_is_right(sim_log):
+    """`position_nees_loss`: the mean over the fixes of NEES/2 + log det S/2 + log 2 pi, with the
+    aligned error and the interpolated, rotated position covariance (+ the fixes' variance),
+    numpy here; and its gradient against central differences. (Its minimum is not at the true
+    noise: EKF-SLAM is overconfident over a run, so wider noise scores better on one run.)"""
+    from jaxslam.jobs.replay import ReplayOptions, _setup
+
+    log = read_log(sim_log)
+    _, filt, noise, ep, _, pose0, cov0, _ = _setup(log, ReplayOptions(blocks=0))
+    K = 300
+    meas = jax.tree.map(lambda a: a[:K], ep.measurements)
+    t = np.asarray(ep.t)[:K]
+    fixes = jt.GroundTruthFixes.at_epochs(t, log.groundtruth_t, log.groundtruth)
+    params = jt.ModelParams(noise, speed_scale=SPEED_SCALE)
+    f, nz = params.apply(filt)
+    tr = js.run_filter(f, nz, meas, init_pose=pose0, init_cov=cov0)
+    pose, pcov = np.asarray(tr.pose), np.asarray(tr.pose_cov)[:, :2, :2]
+    i, w = np.asarray(fixes.index), np.asarray(fixes.weight)
+    est = (1 - w)[:, None] * pose[i, :2] + w[:, None] * pose[i + 1, :2]
+    cov = (1 - w)[:, None, None] * pcov[i] + w[:, None, None] * pcov[i + 1]
+    ref = np.asarray(fixes.xy)
+    al = evaluation.align(ref, est, "se2")
+    err = ref - al.apply_xy(est)
+    c, s = math.cos(al.theta), math.sin(al.theta)
+    rot = np.array([[c, -s], [s, c]])
+    gt_std = 0.05
+    S = rot @ cov @ rot.T + gt_std**2 * np.eye(2)
+    nees = np.einsum("gi,gi->g", err, np.linalg.solve(S, err[..., None])[..., 0])
+    want = np.mean(0.5 * nees + 0.5 * np.linalg.slogdet(S)[1]) + math.log(2 * math.pi)
+    kw = dict(init_pose=pose0, init_cov=cov0, checkpoint_every=None, groundtruth_std=gt_std)
+    loss = jax.jit(lambda p: jt.position_nees_loss(filt, p, meas, fixes, **kw))
+    np.testing.assert_allclose(float(loss(params)), want, rtol=1e-9)
+
+    def of(x):
+        return loss(jt.ModelParams(js.NoiseParams(x[:2], x[2:4]), speed_scale=x[4]))
+
+    x0 = jnp.r_[noise.log_control_std, noise.log_obs_std, SPEED_SCALE]
+    g = np.asarray(jax.jit(jax.grad(of))(x0))
+    h = 1e-6
+    fd = [(float(of(x0.at[k].add(h))) - float(of(x0.at[k].add(-h)))) / (2 * h) for k in range(5)]
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="groundtruth_std"):
+        jt.position_nees_loss(filt, params, meas, fixes, groundtruth_std=-1.0)

@@ -74,7 +74,14 @@ def add_arguments(p) -> None:
         "--loss",
         default="nll",
         help="nll (the likelihood of all observations; no ground truth needed), pose or nees "
-        "(simulated runs), ate (a LOG with ground truth: the aligned trajectory error)",
+        "(simulated runs; with a LOG with ground truth, nees: the position NEES's consistency), "
+        "ate (a LOG with ground truth: the aligned trajectory error)",
+    )
+    p.add_argument(
+        "--groundtruth-std",
+        type=o.nonneg_float,
+        default=0.0,
+        help="LOG, --loss nees: the ground truth's own standard deviation (m)",
     )
     p.add_argument("--solver", default="bfgs", choices=list(SOLVERS))
     p.add_argument(
@@ -101,6 +108,8 @@ def run(args) -> int:
         raise ValueError("--seconds and --no-holdout go with a LOG to tune on")
     if args.fit_speed_scale or args.fit_speed_bias:
         raise ValueError("--fit-speed-scale and --fit-speed-bias go with a LOG to tune on")
+    if args.groundtruth_std:
+        raise ValueError("--groundtruth-std goes with a LOG to tune on (--loss nees)")
     scenario = o.build_scenario(args)
     t0 = time.perf_counter()
     report = tune_job(
@@ -139,6 +148,8 @@ def _tune_log(args) -> int:
         raise ValueError(f"on a log --loss must be one of {', '.join(LOG_LOSSES)}, got {args.loss}")
     if args.fit_wheelbase:
         raise ValueError("--fit-wheelbase applies to simulated runs (a log's model is its own)")
+    if args.groundtruth_std and args.loss != "nees":
+        raise ValueError("--groundtruth-std goes with --loss nees")
     t0 = time.perf_counter()
     r = tune_log(
         args.log,
@@ -152,6 +163,7 @@ def _tune_log(args) -> int:
         fit_speed_scale=args.fit_speed_scale,
         fit_speed_bias=args.fit_speed_bias,
         fit_range_bias=args.fit_range_bias,
+        groundtruth_std=args.groundtruth_std,
         fit_noise=args.fit_noise,
         config=args.log_config,
         solver=args.solver,

@@ -33,6 +33,7 @@ from ..tuning import (
     consistency,
     fit,
     innovation_nll,
+    position_nees_loss,
     simulate_runs,
     tune_spec,
 )
@@ -271,9 +272,9 @@ few per cent with any change of the noise (other associations, other linearisati
 on a simulated log, the correct speed scale fitted on 60 s moved it by +3.5 %); what the check
 guards against is a fit that breaks the replay (on Victoria Park, ATE x20-x50 and a full map)."""
 
-LOG_LOSSES = ("nll", "ate")
+LOG_LOSSES = ("nll", "ate", "nees")
 """The losses `tune_log` fits: the likelihood of all observations, or (with ground truth)
-the aligned trajectory error."""
+the aligned trajectory error or the position NEES's consistency."""
 
 
 def tune_log(
@@ -290,6 +291,7 @@ def tune_log(
     fit_speed_scale: bool = False,
     fit_speed_bias: bool = False,
     fit_range_bias: bool = False,
+    groundtruth_std: float = 0.0,
     config: str | os.PathLike | None = None,
     solver: str = "bfgs",
     max_steps: int = 30,
@@ -304,7 +306,11 @@ def tune_log(
     (`jaxslam.tuning.innovation_nll`: under nearest neighbour every observation enters, the
     ones no landmark explains with the new-landmark density); ``"ate"``: minimise the
     trajectory error against the log's ground truth after an SE(2) alignment
-    (`jaxslam.tuning.ate_loss`, a calibration: reuse the noise on runs without ground truth).
+    (`jaxslam.tuning.ate_loss`, a calibration: reuse the noise on runs without ground truth);
+    ``"nees"``: make the position NEES against the ground truth consistent, by the log score of
+    the fixes under the filter's estimate (`jaxslam.tuning.position_nees_loss`;
+    `groundtruth_std`: the fixes' own standard deviation in m, added to the filter's
+    covariance).
     It starts from the log's own values (or `config`'s) and runs on the first `seconds` of
     the log (default: the first half with `holdout`, else all of it).
 
@@ -350,9 +356,9 @@ def tune_log(
     log = read_log(log_dir)
     if config is not None:
         log = dataclasses.replace(log, config=read_log_config(config))
-    if loss == "ate" and log.groundtruth is None:
+    if loss in ("ate", "nees") and log.groundtruth is None:
         raise ValueError(
-            f"tune_log: loss 'ate' needs ground truth: {log.folder or 'the log'} has no "
+            f"tune_log: loss {loss!r} needs ground truth: {log.folder or 'the log'} has no "
             "groundtruth.csv"
         )
     cfg = log.config
@@ -391,16 +397,30 @@ def tune_log(
         speed_scale=fit_speed_scale,
         speed_bias=fit_speed_bias,
     )
-    if loss == "ate":
+    if loss in ("ate", "nees"):
         fixes = GroundTruthFixes.at_epochs(t[:K], log.groundtruth_t, log.groundtruth)
-        ce = default_checkpoint(K)
+        kw = dict(init_pose=pose0, init_cov=cov0, checkpoint_every=default_checkpoint(K))
+        if loss == "nees":
+            kw["groundtruth_std"] = float(groundtruth_std)
+        supervised = ate_loss if loss == "ate" else position_nees_loss
+        # BFGS's first step is minus the gradient: the loss must be of order one (`fit`), so
+        # it is divided by its magnitude at the start.
+        start = float(
+            filter_jit(lambda f, p, d: supervised(f, p, d, fixes, **kw))(filt, init, meas)
+        )
+        if not math.isfinite(start):
+            raise ValueError(
+                f"tune_log: the {loss} loss at the start is {start}: the filter fails on the "
+                "fit window with the start values (try replay on it)"
+            )
+        loss_scale = abs(start) if abs(start) > 1e-12 else 1.0
 
         def objective(f, p, d):
-            return ate_loss(f, p, d, fixes, init_pose=pose0, init_cov=cov0, checkpoint_every=ce)
+            return supervised(f, p, d, fixes, **kw) / loss_scale
 
         fit_loss = objective
     else:
-        fixes, fit_loss = None, "nll"
+        fixes, fit_loss, loss_scale = None, "nll", None
     res = fit(
         filt,
         init,
@@ -433,7 +453,15 @@ def tune_log(
         "log": os.path.abspath(os.fspath(log_dir)),
         "association": association,
         "loss": loss,
-        "loss_definition": _LOSS_DEFINITIONS[loss],
+        "loss_definition": _LOSS_DEFINITIONS[loss]
+        + (
+            "; the fit minimises it divided by its magnitude at the start (loss_scale), and the "
+            "loss history is in those units"
+            if loss_scale is not None
+            else ""
+        ),
+        **({"groundtruth_std": float(groundtruth_std)} if loss == "nees" else {}),
+        **({"loss_scale": loss_scale} if loss_scale is not None else {}),
         "tuned": tuned,
         "capacity": st["capacity"],
         "gate_accept": st["gate_accept"],
@@ -494,6 +522,12 @@ _LOSS_DEFINITIONS = {
     "ate": (
         "mean squared position error at the ground-truth fixes of the fit window (estimate "
         "interpolated linearly between epochs) after a least-squares SE(2) alignment"
+    ),
+    "nees": (
+        "negative log-likelihood per fix of the fit window's ground-truth fixes under the "
+        "filter's position estimate (NEES/2 + log det S/2 + log 2 pi, after the SE(2) "
+        "alignment of 'ate'; S the filter's position covariance, rotated by the alignment, "
+        "plus the fixes' own variance groundtruth_std^2): its minimum makes the NEES consistent"
     ),
 }
 

@@ -12,8 +12,8 @@ calibration, a log's aligned trajectory error). The pieces:
   `SteeringBias` and `RangeBias` (the base models are not changed).
 - Losses, plain differentiable functions of ``(filter, params, data)`` averaged over a batch of
   runs: `innovation_nll` (the likelihood of all observations, under any association:
-  `likelihood_filter`), `pose_loss`, `nees_loss`, `ate_loss` (against a log's ground-truth
-  fixes, `GroundTruthFixes`, after `align_se2`), and `innovation_residuals` (residuals for
+  `likelihood_filter`), `pose_loss`, `nees_loss`, `ate_loss` and `position_nees_loss` (against a
+  log's ground-truth fixes, `GroundTruthFixes`, after `align_se2`), and `innovation_residuals` (residuals for
   least-squares solvers); they share one trace call, `batch_traces` (the filter vmapped over
   the runs of `as_batch(data)`), which a loss of one's own can use too.
 - `fit`: minimise a loss with an optimistix solver (BFGS by default, Levenberg-Marquardt on
@@ -51,6 +51,7 @@ from ._losses import (
     nees_loss as nees_loss,
     particle_nll as particle_nll,
     pose_loss as pose_loss,
+    position_nees_loss as position_nees_loss,
 )
 from ._params import ModelParams as ModelParams, tune_spec as tune_spec
 from ._runs import consistency as consistency, simulate_runs as simulate_runs

@@ -465,17 +465,28 @@ class GroundTruthFixes(eqx.Module):
         w = self.weight[:, None].astype(p.dtype)
         return (1 - w) * p[self.index] + w * p[self.index + 1]
 
+    def covariances(self, pose_cov: Float[Array, "K 3 3"]) -> Float[Array, "G 2 2"]:
+        """The estimate's position covariance at the fixes, interpolated as `positions`."""
+        c = pose_cov[:, :2, :2]
+        w = self.weight[:, None, None].astype(c.dtype)
+        return (1 - w) * c[self.index] + w * c[self.index + 1]
+
 
 def align_se2(ref: Float[Array, "G 2"], est: Float[Array, "G 2"]) -> Float[Array, "G 2"]:
     """`est` moved onto `ref` by the least-squares rotation and translation (Umeyama 1991
     without scale, as `jaxslam.evaluation.align`'s ``"se2"``), differentiably."""
+    rot, mr, me = _se2_fit(ref, est)
+    return (est - me) @ rot.T + mr
+
+
+def _se2_fit(ref, est):
+    """The rotation and the two centroids of `align_se2`."""
     mr, me = jnp.mean(ref, axis=0), jnp.mean(est, axis=0)
     a, b = ref - mr, est - me
     h = b.T @ a  # sum_i b_i a_i^T
     theta = jnp.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
     c, s_ = jnp.cos(theta), jnp.sin(theta)
-    rot = jnp.stack([jnp.stack([c, -s_]), jnp.stack([s_, c])])
-    return b @ rot.T + mr
+    return jnp.stack([jnp.stack([c, -s_]), jnp.stack([s_, c])]), mr, me
 
 
 def ate_loss(
@@ -508,6 +519,63 @@ def ate_loss(
     est = fixes.positions(tr.pose[0])
     aligned = align_se2(fixes.xy.astype(est.dtype), est)
     return jnp.mean(jnp.sum((fixes.xy - aligned) ** 2, axis=-1))
+
+
+def position_nees_loss(
+    filt: EKFSLAM,
+    params: ModelParams | NoiseParams,
+    data: Measurements,
+    fixes: GroundTruthFixes,
+    *,
+    groundtruth_std: float = 0.0,
+    init_pose: ArrayLike | None = None,
+    init_cov: ArrayLike | None = None,
+    checkpoint_every: int | tuple[int, ...] | None | str = "auto",
+) -> Float[Array, ""]:
+    """Supervised on a log with ground truth: NEES calibration of the position by the log
+    score, the negative log-likelihood of the fixes under the filter's position estimate,
+    per fix: ``mean_g (NEES_g / 2 + log det S_g / 2 + log 2 pi)``. ``NEES_g = e^T S^-1 e``,
+    ``e`` the fix minus the estimate (interpolated between epochs, `GroundTruthFixes`) after
+    the SE(2) alignment of `ate_loss`, ``S`` the filter's position covariance, rotated by the
+    alignment, plus ``groundtruth_std^2 I`` (the fixes' own noise; 0: exact).
+
+    Its minimum over a scale of the covariance has the average NEES at its 2 degrees of
+    freedom, so it makes the NEES consistent; unlike a loss on the NEES alone (``(log ANEES -
+    log 2)^2``), it also pays for a vague estimate, through ``log det S``, and so cannot be
+    met by noise so large that the filter learns nothing (on Victoria Park that loss went to
+    control sigmas of ~1000 m/s). Differentiates through the filter and the alignment.
+    Arguments as `ate_loss`."""
+    if not (math.isfinite(groundtruth_std) and groundtruth_std >= 0):
+        raise ValueError(
+            f"position_nees_loss: groundtruth_std must be finite and >= 0, got {groundtruth_std}"
+        )
+    tr, _ = batch_traces(
+        filt,
+        params,
+        data,
+        pose=True,
+        init_pose=init_pose,
+        init_cov=init_cov,
+        checkpoint_every=checkpoint_every,
+    )
+    if tr.pose.shape[0] != 1:
+        raise ValueError(f"position_nees_loss: one run of measurements, got {tr.pose.shape[0]}")
+    nees, logdet = _position_nees(tr.pose[0], tr.pose_cov[0], fixes, groundtruth_std)
+    return jnp.mean(0.5 * nees + 0.5 * logdet) + math.log(2 * math.pi)
+
+
+def _position_nees(pose, pose_cov, fixes, groundtruth_std):
+    """The position NEES at the fixes after the SE(2) alignment, and ``log det S``."""
+    est = fixes.positions(pose)
+    ref = fixes.xy.astype(est.dtype)
+    rot, mr, me = _se2_fit(ref, est)
+    e = ref - ((est - me) @ rot.T + mr)
+    S = rot @ fixes.covariances(pose_cov) @ rot.T
+    S = S + groundtruth_std**2 * jnp.eye(2, dtype=S.dtype)
+    L = jnp.linalg.cholesky(S)
+    w = jax.scipy.linalg.solve_triangular(L, e[..., None], lower=True)[..., 0]
+    logdet = 2 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+    return jnp.sum(w**2, axis=-1), logdet
 
 
 LOSSES: dict[str, Callable] = {"nll": innovation_nll, "pose": pose_loss, "nees": nees_loss}
