@@ -2,12 +2,14 @@
 (Bailey et al., IROS 2006; Huang et al. 2008).
 
     python experiments/ekf_consistency.py [--data ../shared/data/bailey_webmap] [--runs 50]
-        [--loops 2] [--association known] [--iterations 3]
+        [--scenario NAME] [--loops 2] [--association known] [--iterations 3]
         [--variants standard heading steer2 iekf fej ideal] [--seed 0]
         [--out results/ekf_consistency]
 
-Every variant filters the same simulated runs (the same study key; reference noise, zero
-initial covariance, the reference start), with `jaxslam.montecarlo`:
+`--scenario NAME` studies a built-in scenario instead of the reference map (`circle`: the
+unicycle circle of Huang et al., 8 turns by default; `--loops` overrides its turns). Every
+variant filters the same simulated runs (the same study key; the scenario's true noise, zero
+initial covariance, its start), with `jaxslam.montecarlo`:
 
 - ``standard``: the reference EKF (batch update, Cholesky form);
 - ``heading``: with the known-heading sensor (``heading_sensor=True``, sigma 0.01 deg);
@@ -86,7 +88,8 @@ def main(argv=None):
     )
     p.add_argument("--data", default=str(HERE.parent.parent / "shared" / "data" / "bailey_webmap"))
     p.add_argument("--runs", type=int, default=50)
-    p.add_argument("--loops", type=int, default=2)
+    p.add_argument("--scenario", default=None, help="a built-in scenario instead of --data")
+    p.add_argument("--loops", type=int, default=None, help="default: 2 of the reference map")
     p.add_argument("--association", default="known", choices=["known", "nn"])
     p.add_argument("--iterations", type=int, default=3, help="IEKF iterations")
     p.add_argument(
@@ -101,7 +104,16 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     t_all = time.perf_counter()
 
-    scn = js.data.load_webmap(args.data, loops=args.loops)
+    if args.scenario is None:
+        loops = 2 if args.loops is None else args.loops
+        scn = js.data.load_webmap(args.data, loops=loops)
+        where = f"{loops} loops of the reference map"
+    else:
+        extra = {} if args.loops is None else {"loops": args.loops}
+        scn = js.scenarios.by_name(args.scenario, **extra)
+        where = (
+            f"{scn.params['loops']} loops of the {args.scenario} scenario ({scn.params['motion']})"
+        )
     noise = scn.noise()
     key = jr.key(args.seed)
     assoc = args.association
@@ -206,7 +218,7 @@ def main(argv=None):
     ax.set_xlabel("time (s)")
     ax.set_ylabel("average pose NEES (3 dof)")
     ax.set_title(
-        f"EKF-SLAM consistency, {args.runs} runs, {args.loops} loops of the reference map, "
+        f"EKF-SLAM consistency, {args.runs} runs, {where}, "
         f"{assoc} association\n(thin: per epoch; thick: {args.smooth_s:g} s moving average; "
         "dotted: the per-epoch NEES leaves the band for good)",
         fontsize=10,
@@ -247,10 +259,10 @@ def main(argv=None):
         )
 
     text = (
-        f"# EKF-SLAM consistency and its fixes ({args.runs} runs, {args.loops} loops of the "
-        f"reference map, {assoc} association)\n\n"
+        f"# EKF-SLAM consistency and its fixes ({args.runs} runs, {where}, {assoc} "
+        "association)\n\n"
         "Every variant filters the same simulated runs (seed "
-        f"{args.seed}; reference noise; zero initial covariance). 'Leaves the band for good' is "
+        f"{args.seed}; the scenario's true noise; zero initial covariance). 'Leaves the band for good' is "
         "the last epoch at which the average pose NEES is inside its 95 % band; the heading "
         "uncertainty there is the Monte Carlo RMS heading error over the runs (the true error's "
         "spread, `MonteCarloResult.rmse_heading`). The IEKF uses "
@@ -270,7 +282,7 @@ def main(argv=None):
     with js.io.atomic_path(os.path.join(args.out, "results.json")) as tmp:
         with open(tmp, "w") as f:
             json.dump(
-                {"runs": args.runs, "loops": args.loops, "association": assoc, "variants": out},
+                {"runs": args.runs, "scenario": where, "association": assoc, "variants": out},
                 f,
                 indent=2,
             )

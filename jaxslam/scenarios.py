@@ -53,3 +53,92 @@ def loop(**params) -> Scenario:
     reference simulator's parameters (override any of `jaxslam.sim.DEFAULTS` by keyword)."""
     wp, lm = loop_geometry()
     return Scenario.create(lm, wp, **params)
+
+
+def circle(
+    radius: float = 10.0,
+    num_landmarks: int = 20,
+    loops: int = 8,
+    speed: float = 1.0,
+    offset: float = 3.0,
+    **params,
+) -> Scenario:
+    """A unicycle driving a circle several times among a ring of landmarks: the setting of the
+    EKF-SLAM consistency and observability studies of Huang, Mourikis & Roumeliotis (first
+    estimates Jacobians, ICRA 2008; observability-constrained EKF, IJRR 2010). There a robot
+    with a short-range, all-round sensor circles many times through 20 landmarks; the values
+    here are ours.
+
+    The course is a control program: ``(v, omega) = (speed, 2 pi / T)`` held for ``loops``
+    turns of ``T`` (the time of a turn at `speed`, in whole observation epochs), from the origin heading along +x (the centre at ``(0, radius)``).
+    Landmarks: `num_landmarks` evenly in angle around the centre, alternately `offset` inside
+    and outside the circle. Defaults: a 10 m circle at 1 m/s (62.8 s a turn), 8 turns, steps
+    of 0.1 s, an observation every 0.5 s, range 6 m all round (``half_fov_deg`` 180), control
+    sigmas 0.15 m/s and 5 deg/s per step, observation sigmas 0.1 m and 2 deg: noise at which
+    the standard EKF's pose NEES starts inside its band and leaves it over the turns, as
+    published, while FEJ's stays in it (`tests/test_scenarios.py`). Any parameter of
+    `jaxslam.sim.DEFAULTS` overrides by keyword.
+    """
+    if not (radius > 0 and speed > 0 and 0 < offset < radius):
+        raise ValueError(
+            f"circle: want radius > 0, speed > 0 and 0 < offset < radius, got {radius}, "
+            f"{speed}, {offset}"
+        )
+    angle = 2 * np.pi * (np.arange(num_landmarks) + 0.5) / num_landmarks
+    ring = radius + offset * np.where(np.arange(num_landmarks) % 2 == 0, -1.0, 1.0)
+    lm = np.stack([ring * np.sin(angle), radius - ring * np.cos(angle)], axis=1)
+    dt, every = params.get("dt", 0.1), params.get("obs_every", 5)
+    epoch = dt * every
+    turn = epoch * round(2 * np.pi * radius / (speed * epoch))  # a turn in whole epochs
+    settings = {
+        "motion": "unicycle",
+        "dt": dt,
+        "obs_every": every,
+        "max_range": 6.0,
+        "half_fov_deg": 180.0,
+        "sigma_v": 0.15,
+        "sigma_steer_deg": 5.0,
+        "sigma_range": 0.1,
+        "sigma_bearing_deg": 2.0,
+        "speed": speed,
+        "loops": loops,
+        **params,
+    }
+    return Scenario.create(lm, program=[[turn, speed, 2 * np.pi / turn]], **settings)
+
+
+def figure_eight(
+    lobe_radius: float = 40.0,
+    spacing: float = 10.0,
+    band: tuple[float, float] = (3.0, 9.0),
+    **params,
+) -> Scenario:
+    """The reference bicycle on a figure of eight: two circular lobes of `lobe_radius` that meet
+    at the origin, driven once (anticlockwise, then clockwise), with landmarks on a regular grid
+    of `spacing` metres near the path: repeated structure, where data association is hard (a
+    crossing revisits the same landmarks from other headings, and a grid offers many
+    equally plausible pairings). Waypoints every 30 degrees of each lobe; landmarks: the points
+    of the grid whose distance from the lobes lies in `band` (m). The reference simulator's
+    other parameters (override by keyword, `jaxslam.sim.DEFAULTS`)."""
+    a = np.radians(np.arange(30, 361, 30))
+    left = np.stack([lobe_radius * np.sin(a), lobe_radius * (1 - np.cos(a))], axis=1)
+    right = np.stack([lobe_radius * np.sin(a), -lobe_radius * (1 - np.cos(a))], axis=1)
+    wp = np.concatenate([left, right])
+    r = 2 * lobe_radius + band[1] + spacing
+    g = np.arange(-r, r + spacing / 2, spacing)
+    grid = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2) + spacing / 2
+    centres = np.array([[0.0, lobe_radius], [0.0, -lobe_radius]])
+    dist = np.min(np.abs(np.linalg.norm(grid[:, None] - centres[None], axis=2) - lobe_radius), 1)
+    lm = grid[(dist >= band[0]) & (dist <= band[1])]
+    return Scenario.create(lm, wp, **params)
+
+
+BUILT_IN = {"loop": loop, "circle": circle, "figure_eight": figure_eight}
+"""The built-in scenarios by name (`jaxslam montecarlo --scenario NAME`)."""
+
+
+def by_name(name: str, **params) -> Scenario:
+    """The built-in scenario `name` (`BUILT_IN`), its parameters overridden by keyword."""
+    if name not in BUILT_IN:
+        raise ValueError(f"unknown scenario {name!r}; built in: {', '.join(BUILT_IN)}")
+    return BUILT_IN[name](**params)

@@ -53,6 +53,12 @@ fraction = float_in(0.0, 1.0, open_lo=True, what="a number in (0, 1]")
 
 def scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario (default: the embedded loop)")
+    g.add_argument(
+        "--scenario",
+        metavar="NAME|JSON",
+        help="a built-in scenario (loop, circle, figure_eight) or a JSON file of a whole "
+        "scenario (landmarks, waypoints or program, parameters)",
+    )
     g.add_argument("--landmarks", metavar="CSV", help="landmark CSV with header x,y")
     g.add_argument("--waypoints", metavar="CSV", help="waypoint CSV with header x,y")
     g.add_argument("--config", metavar="JSON", help="JSON object overriding scenario parameters")
@@ -62,7 +68,7 @@ def scenario_args(p: argparse.ArgumentParser) -> None:
 def scenario_argv(args) -> list[str]:
     """The `scenario_args` options of `args` as a command line (for a subprocess)."""
     argv = []
-    for name in ("landmarks", "waypoints", "config", "loops"):
+    for name in ("scenario", "landmarks", "waypoints", "config", "loops"):
         value = getattr(args, name, None)
         if value is not None:
             argv += [f"--{name}", str(value)]
@@ -131,14 +137,19 @@ def blocks_arg(text: str):
 
 
 def build_scenario(args):
-    """The scenario the options name (`jaxslam.data.scenario_from_options`): the embedded loop,
-    a ``--config`` JSON over it, or the ``--landmarks``/``--waypoints`` CSV files."""
+    """The scenario the options name (`jaxslam.data.scenario_from_options`): the embedded loop
+    or the ``--scenario`` (a built-in's name or a whole scenario's JSON), a ``--config`` JSON
+    over it, or the ``--landmarks``/``--waypoints`` CSV files."""
     from ..data import scenario_from_options
 
     if (args.landmarks is None) != (args.waypoints is None):
         raise ValueError("--landmarks and --waypoints go together")
     return scenario_from_options(
-        landmarks=args.landmarks, waypoints=args.waypoints, config=args.config, loops=args.loops
+        scenario=args.scenario,
+        landmarks=args.landmarks,
+        waypoints=args.waypoints,
+        config=args.config,
+        loops=args.loops,
     )
 
 

@@ -142,7 +142,7 @@ def run(args) -> int:
 def _tune_log(args) -> int:
     from ..jobs.tune import LOG_LOSSES, tune_log
 
-    if args.landmarks or args.waypoints or args.config or args.loops is not None:
+    if args.scenario or args.landmarks or args.waypoints or args.config or args.loops is not None:
         raise ValueError("scenario options do not apply when tuning on a log")
     if args.loss not in LOG_LOSSES:
         raise ValueError(f"on a log --loss must be one of {', '.join(LOG_LOSSES)}, got {args.loss}")

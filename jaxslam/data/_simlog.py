@@ -12,16 +12,17 @@ from ._log_config import LogConfig
 
 def simulation_log(scenario, sim, *, with_ids: bool = True) -> Log:
     """The generic log of one simulated run (`jaxslam.simulate` output, no batch axis): the
-    scenario's bicycle, sensor and noise (control sigmas per ``scenario.dt``), its start pose,
+    scenario's motion model, sensor and noise (control sigmas per ``scenario.dt``), its start pose,
     the noisy controls at their step times, every epoch's observations (with the true ids if
     `with_ids`; an epoch without any is written as an empty scan), the true poses as ground truth
     and the true landmarks; the recommended filter settings are the scenario's gates and twice
     as many landmark slots as landmarks (room for spurious nearest-neighbour landmarks)."""
     p = scenario.params
     meas, truth = sim.measurements, sim.truth
+    motion, motion_params = scenario.motion_spec
     cfg = LogConfig(
-        motion="bicycle",
-        motion_params={"wheelbase": float(p["wheelbase"])},
+        motion=motion,
+        motion_params=motion_params,
         nominal_dt=float(p["dt"]),
         control_std=(float(p["sigma_v"]), math.radians(p["sigma_steer_deg"])),
         obs_std=(float(p["sigma_range"]), math.radians(p["sigma_bearing_deg"])),
