@@ -24,10 +24,10 @@ from . import metrics
 from ._io import jsonable, write_json, write_npz
 from ._solution import RESULTS, result_name
 from ._xla import METRICS_COMPILER_OPTIONS, SIMULATOR_COMPILER_OPTIONS, filter_compiler_options
-from .filters import DISCARDED, INVALID, RUN_AXIS, AbstractFilter, SaveAt
+from .filters import DISCARDED, INVALID, NEW, RUN_AXIS, AbstractFilter, SaveAt
 from .filters._driver import run_filter_unjitted
 from .models import NoiseParams
-from .sim import Scenario, simulate
+from .sim import Scenario, Twin
 
 # Per-epoch diagnostics that particle filters report in their info, averaged over runs if present.
 _PARTICLE_SERIES = ("neff", "resampled", "distinct_ancestors")
@@ -43,7 +43,8 @@ class MonteCarloResult:
       filters: ``neff``, ``resampled``, ``distinct_ancestors``);
     - `per_run`: ``failed``, ``result`` (a `RESULTS` index), ``ate``, ``landmark_rmse``,
       ``nis_sum``, ``nis_count``, ``assoc_total``, ``assoc_correct``, ``assoc_discarded``,
-      ``landmarks``, ``nees_degenerate`` (epochs whose pose covariance is degenerate,
+      the association outcomes (`association_outcomes`: ``assoc_real``, ``assoc_right``,
+      ``assoc_wrong``, ``assoc_missed``, ``assoc_clutter``, ``assoc_spurious``), ``landmarks``, ``nees_degenerate`` (epochs whose pose covariance is degenerate,
       `jaxslam.metrics.degenerate_covariance`), and per RPE delta ``D`` (``1m``, ``5m``, ``10m``,
       ``1s``, ``10s``; pairs along the true course, `jaxslam.evaluation.rpe_pairs`)
       ``rpe_translation_D`` (m) and ``rpe_rotation_deg_D``, each the RMSE over the run's pairs;
@@ -145,6 +146,7 @@ class MonteCarloResult:
             "association_discarded_fraction": float(pr["assoc_discarded"][good].sum() / total)
             if total
             else float("nan"),
+            "association": _outcome_fractions(pr, good),
             "landmarks_mapped_mean": mean(pr["landmarks"]),
             "failed_runs": self.failed_runs,
             "failure_reasons": [str(c) for c in codes],
@@ -155,6 +157,25 @@ class MonteCarloResult:
             out["resample_fraction"] = float(np.nanmean(self.series["resampled"]))
             out["distinct_ancestors_final"] = float(self.series["distinct_ancestors"][-1])
         return jsonable(out)
+
+
+def _outcome_fractions(pr, good) -> dict[str, float]:
+    """The association outcomes of the good runs as fractions (`association_outcomes`)."""
+    if "assoc_real" not in pr:  # a study written before the outcomes were counted
+        return {}
+    n = {k: int(pr[f"assoc_{k}"][good].sum()) for k in ("real", "clutter")}
+
+    def frac(k, of):
+        return float(pr[f"assoc_{k}"][good].sum() / n[of]) if n[of] else float("nan")
+
+    return {
+        "correct": frac("right", "real"),
+        "wrong": frac("wrong", "real"),
+        "missed": frac("missed", "real"),
+        "spurious": frac("spurious", "clutter"),
+        "real_detections": n["real"],
+        "false_alarms": n["clutter"],
+    }
 
 
 DEFINITIONS = {
@@ -170,18 +191,21 @@ DEFINITIONS = {
     "rpe": "per delta (m: path length, s: time along the true course; consecutive pairs as "
     "evo's): mean over good runs of each run's RMSE of the translation part (m) and rotation "
     "angle (deg) of (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)",
+    "association": "correct, wrong and missed: fractions of the good runs' detections of "
+    "real landmarks that update their own landmark (or start it when first seen), update "
+    "another one, or neither; spurious: fraction of the false alarms that update or start a "
+    "landmark (jaxslam.montecarlo.association_outcomes)",
     "failed_runs": "runs whose filter failed (non-finite values, capacity exceeded, ...) or "
     "whose NEES is not finite: left out of every average",
 }
 
 
-def rpe_pairs(scenario: Scenario) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def rpe_pairs(scenario: Scenario | Twin) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """The RPE pairs of a scenario's epochs along its true course, by name (``"1m"``, ...,
     ``"10s"``; the deltas of `jaxslam.evaluation`); a delta longer than the course has none."""
     from .evaluation import RPE_DISTANCES, RPE_SECONDS, rpe_pairs as pairs_of
 
-    S = scenario.steps_per_epoch
-    poses = np.asarray(scenario.course_poses)[S::S][: scenario.num_epochs]
+    poses = scenario.epoch_poses
     t = scenario.epoch_times
     out = {}
     for deltas, unit in ((RPE_DISTANCES, "m"), (RPE_SECONDS, "s")):
@@ -192,11 +216,33 @@ def rpe_pairs(scenario: Scenario) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def association_outcomes(assoc, expected, valid, ids) -> dict[str, jax.Array]:
+    """Counts of one run's association outcomes against the truth (the ids the simulator
+    knows; vmappable). A detection of a real landmark (id >= 0) is *correct* if it updates the
+    landmark's slot, or starts a landmark on its first sighting; *wrong* if it updates another
+    slot (or, on a first sighting, any slot); *missed* otherwise (discarded, refused for
+    capacity, or a re-sighting that starts a duplicate). These three partition the real
+    detections (``assoc_real``). A false alarm (id -1, ``assoc_clutter``) is *spurious* if it
+    updates a landmark or starts one, and rejected otherwise."""
+    real = valid & (ids >= 0)
+    clutter = valid & (ids < 0)
+    uses = assoc >= 0
+    first_started = (expected == NEW) & (assoc == NEW)
+    return {
+        "assoc_real": jnp.sum(real),
+        "assoc_right": jnp.sum(real & ((uses & (assoc == expected)) | first_started)),
+        "assoc_wrong": jnp.sum(real & uses & (assoc != expected)),
+        "assoc_missed": jnp.sum(real & ~uses & ~first_started),
+        "assoc_clutter": jnp.sum(clutter),
+        "assoc_spurious": jnp.sum(clutter & (uses | (assoc == NEW))),
+    }
+
+
 def run_metrics(
     filt: AbstractFilter,
     trace,
     data,
-    scenario: Scenario,
+    scenario: Scenario | Twin,
     rpe: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> dict[str, jax.Array]:
     """Per-run statistics of one filter run against the simulated truth (vmappable); `rpe`:
@@ -224,6 +270,7 @@ def run_metrics(
         "assoc_total": jnp.sum(valid & (expected != INVALID)),
         "assoc_correct": jnp.sum(valid & (expected != INVALID) & (assoc == expected)),
         "assoc_discarded": jnp.sum(valid & (assoc == DISCARDED)),
+        **association_outcomes(assoc, expected, valid, data.measurements.ids),
         "landmarks": jnp.sum(active),
         "nees_degenerate": jnp.sum(metrics.degenerate_covariance(trace.pose_cov)),
     }
@@ -239,14 +286,14 @@ def run_metrics(
 
 def _simulate_chunk(scn_static, sim_noise, scn_dyn, keys):
     scenario = eqx.combine(scn_dyn, scn_static)
-    return jax.vmap(lambda key: simulate(jr.split(key)[0], scenario, sim_noise))(keys)
+    return jax.vmap(lambda key: scenario.simulate(jr.split(key)[0], sim_noise))(keys)
 
 
 def _filter_chunk(filt_static, scn_static, dyn, keys, data):
     filt_dyn, params, scn_dyn = dyn
     filt = eqx.combine(filt_dyn, filt_static)
     scenario = eqx.combine(scn_dyn, scn_static)
-    pose0 = jnp.asarray(scenario.params["start_pose"], dtype=scenario.course_poses.dtype)
+    pose0 = scenario.start_pose
 
     def one(key, data):
         k_filt = jr.split(key)[1]  # [0] simulated the run
@@ -321,7 +368,7 @@ _CPU_MIN_CHUNK = 32
 
 
 def default_chunk_size(
-    filt: AbstractFilter, params: NoiseParams, scenario: Scenario, budget: int = 2**31
+    filt: AbstractFilter, params: NoiseParams, scenario: Scenario | Twin, budget: int = 2**31
 ) -> int:
     """Runs per compiled chunk: one chunk's working set stays near `budget` bytes, and on a CPU
     its filter states near 4 MiB (at least 32 runs), so that they stay in cache."""
@@ -341,7 +388,7 @@ def default_chunk_size(
 def montecarlo(
     filt: AbstractFilter,
     params: NoiseParams,
-    scenario: Scenario,
+    scenario: Scenario | Twin,
     *,
     runs: int,
     key: PRNGKeyArray,
@@ -378,7 +425,7 @@ def montecarlo(
 
     - `filt`: the filter (e.g. ``EKFSLAM.from_scenario(scenario)``).
     - `params`: the filter's noise parameters.
-    - `scenario`: the simulated world.
+    - `scenario`: the simulated world: a `Scenario`, or a log's `Twin`.
     - `runs`: number of runs (>= 1).
     - `key`: PRNG key of the study.
     - `sim_noise`: the true noise of the simulation (default ``scenario.noise()``).
@@ -497,6 +544,14 @@ def montecarlo(
     return dataclasses.replace(res, rpe_pairs={k: len(v[0]) for k, v in pairs.items()})
 
 
+_OUTCOMES = (
+    "assoc_real",
+    "assoc_right",
+    "assoc_wrong",
+    "assoc_missed",
+    "assoc_clutter",
+    "assoc_spurious",
+)
 _PER_RUN = (
     "failed",
     "result",
@@ -507,6 +562,7 @@ _PER_RUN = (
     "assoc_total",
     "assoc_correct",
     "assoc_discarded",
+    *_OUTCOMES,
     "landmarks",
     "nees_degenerate",
 )
@@ -525,6 +581,7 @@ _RUN_DTYPES = {
     "assoc_total": np.int64,
     "assoc_correct": np.int64,
     "assoc_discarded": np.int64,
+    **dict.fromkeys(_OUTCOMES, np.int64),
     "landmarks": np.int64,
     "nees_degenerate": np.int64,
 }

@@ -10,6 +10,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import jax.random as jr
 import numpy as np
 import pytest
 
@@ -283,3 +284,28 @@ def test_full_run(vp_log, tmp_path):
     assert s["landmarks"] < s["capacity"]
     for f in ("trajectory.tum", "map.csv", "summary.json", "map.png", "nis.png"):
         assert (out / f).stat().st_size > 0
+
+
+def test_the_ute_twin_of_victoria_park_is_its_dead_reckoning(vp_log):
+    """The twin of the first minute: its course is the ute's dead reckoning of the logged
+    controls (plain numpy, `dead_reckoning`, over the same pieces), its map the replay's
+    anchored to that course, and a replica without noise has the log's controls."""
+    from jaxslam.jobs.twin import log_twin
+
+    _, log, _ = vp_log
+    log = log.head(60.0)
+    tiny = js.NoiseParams.from_std(control=[1e-12, 1e-12], obs=[1e-12, 1e-12])
+    lt = log_twin(log, true_noise=tiny)
+    tw = lt.twin
+    assert lt.map_source == "replay" and 0 < tw.num_landmarks <= lt.replayed.map_active.sum()
+    dt, start = np.asarray(tw.dt), np.asarray(tw.step_start)
+    real = dt > 0
+    u = np.asarray(tw.controls)[real]
+    t = np.append(start[real], start[real][-1] + dt[real][-1])
+    poses, _ = dead_reckoning(t, np.append(u[:, 0], 0.0), np.append(u[:, 1], 0.0), tw.start)
+    ends = np.cumsum(real.sum(axis=1))  # the pose after each epoch's last piece
+    np.testing.assert_allclose(np.asarray(tw.poses)[:, :2], poses[ends, :2], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(js.wrap_angle(tw.poses[:, 2] - poses[ends, 2]), 0.0, atol=1e-9)
+    rep = js.simulate(jr.key(0), tw).measurements
+    np.testing.assert_allclose(np.asarray(rep.controls)[real], u, rtol=0, atol=1e-9)
+    assert int(np.asarray(rep.valid).sum()) > 100

@@ -104,7 +104,13 @@ def filter_args(p: argparse.ArgumentParser) -> None:
         default=0.75,
         help="resample when N_eff < threshold x particles (default 0.75)",
     )
-    g.add_argument("--association", default="nn", choices=["known", "nn"])
+    g.add_argument(
+        "--association",
+        default="nn",
+        choices=["known", "nn", "jcbb"],
+        help="data association: the true ids, nearest neighbour, or joint compatibility branch "
+        "and bound (EKFs only) (default nn)",
+    )
     g.add_argument("--update", default="batch", choices=["batch", "sequential"])
     g.add_argument(
         "--capacity", type=positive_int, help="landmark slots (default: number of landmarks)"

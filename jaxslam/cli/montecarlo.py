@@ -16,6 +16,21 @@ OUTPUTS = [("out", "dir", "--out"), ("checkpoint", "dir", "--checkpoint")]
 
 def add_arguments(p) -> None:
     o.scenario_args(p)
+    t = p.add_argument_group(
+        "twin of a real log (instead of a scenario: replicas of the log's run, filtered as "
+        "`jaxslam replay` filters the log)"
+    )
+    t.add_argument(
+        "--from-log",
+        metavar="LOG",
+        help="a log folder: the course from its controls, the map from its landmarks.csv "
+        "(else from a replay), its sensor and scan times, the noise of its log.json",
+    )
+    t.add_argument(
+        "--log-config",
+        metavar="JSON",
+        help="with --from-log: a log.json to use instead of the log's own (e.g. a tuned one)",
+    )
     o.filter_args(p)
     p.add_argument("--runs", type=o.positive_int, default=100)
     p.add_argument("--seed", type=o.seed, default=0)
@@ -79,6 +94,38 @@ def _describe(args, filt) -> dict:
     }
 
 
+def _twin(args, common):
+    """The study on a log's twin (`jaxslam.jobs.twin.twin_job`)."""
+    from ..jobs.twin import twin_job
+
+    for name in ("scenario", "landmarks", "waypoints", "config", "loops"):
+        if getattr(args, name) is not None:
+            raise ValueError(
+                f"--{name} and --from-log exclude each other (the log is the scenario)"
+            )
+    for flag, bad in (
+        ("--filter ekf-ideal", args.filter == "ekf-ideal"),
+        ("--heading-sensor", args.heading_sensor),
+        ("--inflate-noise", args.inflate_noise),
+        ("--iterations", getattr(args, "iterations", None) is not None),
+    ):
+        if bad:
+            raise ValueError(f"{flag} does not go with --from-log (a log replays as `replay`)")
+    s, _ = twin_job(
+        args.out,
+        args.from_log,
+        config=args.log_config,
+        filter=args.filter,
+        association=args.association,
+        capacity=args.capacity,
+        update=args.update,
+        num_particles=args.particles,
+        blocks=args.blocks,
+        **common,
+    )
+    return s
+
+
 def run(args) -> int:
     import jax
 
@@ -101,22 +148,31 @@ def run(args) -> int:
         }
         jax.distributed.initialize(**kw)
     lead = jax.process_index() == 0
-    scenario = o.build_scenario(args)
-    filt = o.build_filter(args, scenario)
-    s, _ = montecarlo_job(
-        args.out,
-        filt,
-        o.filter_noise(args, scenario),
-        scenario,
+    progress = None if (args.quiet or not lead) else o.Progress("montecarlo")
+    common = dict(
         runs=args.runs,
         seed=args.seed,
-        describe=_describe(args, filt),
         chunk_size=args.chunk_size,
         checkpoint=args.checkpoint,
         resume=args.resume,
         overwrite=args.overwrite,
-        progress=None if (args.quiet or not lead) else o.Progress("montecarlo"),
+        progress=progress,
     )
+    if args.from_log is not None:
+        s = _twin(args, common)
+    else:
+        if args.log_config is not None:
+            raise ValueError("--log-config goes with --from-log")
+        scenario = o.build_scenario(args)
+        filt = o.build_filter(args, scenario)
+        s, _ = montecarlo_job(
+            args.out,
+            filt,
+            o.filter_noise(args, scenario),
+            scenario,
+            describe=_describe(args, filt),
+            **common,
+        )
     if s is None:
         return EXIT_OK
 
@@ -137,6 +193,14 @@ def run(args) -> int:
         f"({fmt(s['run_epochs_per_second'], '.0f')} run-epochs/s, {s['resumed_runs']} runs "
         f"resumed). -> {args.out}/"
     )
+    if "real_log" in s:
+        real = s["real_log"]
+        print(
+            f"the real log: ATE {fmt(real.get('ate_vs_groundtruth'), '.3f')} m against its ground "
+            f"truth, NIS mean {fmt(real['nis_mean'], '.3f')} over {real['updates']} updates, "
+            f"{real['landmarks']} landmarks ({real['result']}); the replicas: NIS mean "
+            f"{fmt(s['nis_mean'], '.3f')}, {fmt(s['landmarks_mapped_mean'], '.1f')} landmarks"
+        )
     failed = s["failed_runs"] / s["runs"]
     if failed > args.max_failed:
         print(

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from ..filters._association import scenario_defaults
 from ._log import Log
 from ._log_config import LogConfig
 
@@ -28,10 +29,12 @@ def simulation_log(scenario, sim, *, with_ids: bool = True) -> Log:
         obs_std=(float(p["sigma_range"]), math.radians(p["sigma_bearing_deg"])),
         max_range=float(p["max_range"]),
         half_fov=math.radians(p["half_fov_deg"]),
+        min_range=float(p["min_range"]),
         initial_pose=tuple(float(v) for v in p["start_pose"]),
         initial_time=0.0,
         filter={
-            "capacity": 2 * int(scenario.num_landmarks),  # room for spurious NN landmarks
+            # room for spurious NN landmarks (and false alarms): `from_scenario`'s default
+            "capacity": scenario_defaults(scenario, None, {}),
             "gate_accept": float(p["gate_accept"]),
             "gate_new": float(p["gate_new"]),
         },

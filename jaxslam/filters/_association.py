@@ -207,7 +207,8 @@ class AbstractAssociation(eqx.Module):
 
 class Known(AbstractAssociation):
     """The measurements' true ids: slot = id, so ids must be ``< capacity`` (an id beyond it
-    is `DROPPED`, and counted)."""
+    is `DROPPED`, and counted). An observation with id ``-1`` is of no landmark (a false
+    alarm): `DISCARDED`."""
 
     name: ClassVar[str] = "known"
     needs_compatibility: ClassVar[bool] = False
@@ -232,6 +233,7 @@ class Known(AbstractAssociation):
         j = jnp.clip(ids, 0, N - 1)
         assoc = jnp.where(active[j], j, NEW)
         assoc = jnp.where(valid & ~in_range, DROPPED, assoc)
+        assoc = jnp.where(ids < 0, DISCARDED, assoc)  # a false alarm: no landmark to update
         return jnp.where(valid, assoc, INVALID).astype(jnp.int32)
 
     def new_slots(self, active, new, ids):
@@ -239,7 +241,7 @@ class Known(AbstractAssociation):
         return jnp.where((ids >= 0) & (ids < N), ids, N).astype(jnp.int32)
 
     def slots_needed(self, last, valid, ids, capacity):
-        top = jnp.where((ids >= 0) & (ids < capacity), ids + 1, capacity)
+        top = jnp.where(ids < 0, 0, jnp.where(ids < capacity, ids + 1, capacity))
         return jnp.maximum(last, jnp.max(jnp.where(valid, top, 0)))
 
 
@@ -316,7 +318,9 @@ def scenario_defaults(scenario, capacity: int | None, kwargs: dict) -> int:
     """For a filter's `from_scenario`: the scenario's gates go into `kwargs` (unless the
     association is an object, whose gates are its own), and the capacity is returned:
     `capacity`, else the number of landmarks with known association (slot = id) or twice that
-    (nearest neighbour may map spurious landmarks: headroom)."""
+    (nearest neighbour may map spurious landmarks: headroom), plus, where the sensor sees
+    false alarms, room for each to start a landmark (the Poisson total over the run's scans,
+    to four standard deviations)."""
     association = kwargs.get("association", "nn")
     if not isinstance(association, AbstractAssociation):
         kwargs.setdefault("gate_accept", scenario.params["gate_accept"])
@@ -324,7 +328,10 @@ def scenario_defaults(scenario, capacity: int | None, kwargs: dict) -> int:
     if capacity is not None:
         return capacity
     known = association == "known" or isinstance(association, Known)
-    return scenario.num_landmarks * (1 if known else 2)
+    if known:
+        return scenario.num_landmarks
+    clutter = scenario.params.get("clutter_rate", 0.0) * scenario.num_epochs
+    return 2 * scenario.num_landmarks + math.ceil(clutter + 4 * math.sqrt(clutter))
 
 
 def _check_density(owner: str, density) -> None:

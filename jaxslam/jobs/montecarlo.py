@@ -28,12 +28,14 @@ def montecarlo_job(
     resume: bool = False,
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any] | None, MonteCarloResult]:
     """Run `runs` simulations of `scenario` through `filt` (`jaxslam.montecarlo`, finished
     chunks kept in `checkpoint`, default ``OUT/chunks``) and write, on process 0 of a
     multi-host study, ``summary.json`` (the settings in `describe`, the scenario, the filter
     noise and `MonteCarloResult.summary`), ``results.npz`` (the per-epoch series, ``run_*``
-    per-run metrics and ``example_*`` run 0), ``nees.png`` and ``map.png``.
+    per-run metrics and ``example_*`` run 0), ``nees.png`` and ``map.png``; `extra` entries
+    go into the summary after the results (e.g. a twin's real log).
 
     **Returns:** ``(summary, result)``; the summary is ``None`` on the other processes."""
     import jax
@@ -68,6 +70,7 @@ def montecarlo_job(
             "obs": np.asarray(params.obs_std).tolist(),
         },
         **res.summary(),
+        **(extra or {}),
     }
     os.makedirs(out, exist_ok=True)
     write_json(os.path.join(out, "summary.json"), summary)

@@ -11,8 +11,9 @@ from ._base import AbstractObservationModel
 class RangeBearing(AbstractObservationModel):
     """Range-bearing sensor: ``z = (|m - p|, atan2(dy, dx) - phi)``.
 
-    A landmark is visible when it is closer than ``max_range`` and its bearing lies within
-    ``+-half_fov`` (the reference sensor: 30 m, forward half-plane, ``half_fov = pi/2``).
+    A landmark is visible when it is closer than ``max_range`` (and not nearer than
+    ``min_range``) and its bearing lies within ``+-half_fov`` (the reference sensor: 30 m,
+    forward half-plane, ``half_fov = pi/2``, no minimum range).
 
     All functions are safe at the degenerate point ``m == p`` (value and gradient finite), so
     unused landmark slots can be evaluated and masked without NaN gradients.
@@ -20,20 +21,30 @@ class RangeBearing(AbstractObservationModel):
 
     max_range: float
     half_fov: float
+    min_range: float
     obs_dim: ClassVar[int] = 2
 
-    def __init__(self, max_range: float = 30.0, half_fov: float = float(jnp.pi / 2)):
+    def __init__(
+        self,
+        max_range: float = 30.0,
+        half_fov: float = float(jnp.pi / 2),
+        min_range: float = 0.0,
+    ):
         """**Arguments:**
 
         - `max_range`: sensor range in metres.
         - `half_fov`: half field of view in radians (``pi/2``: the forward half-plane).
+        - `min_range`: the nearest range seen, in metres (default 0).
         """
         if not max_range > 0:
             raise ValueError(f"RangeBearing: max_range must be > 0, got {max_range}")
         if not 0 < half_fov <= float(jnp.pi):
             raise ValueError(f"RangeBearing: half_fov must be in (0, pi], got {half_fov}")
+        if not 0 <= min_range < max_range:
+            raise ValueError(f"RangeBearing: min_range must be in [0, max_range), got {min_range}")
         self.max_range = float(max_range)
         self.half_fov = float(half_fov)
+        self.min_range = float(min_range)
 
     def __call__(self, pose, landmark):
         d = landmark - pose[:2]
@@ -44,7 +55,7 @@ class RangeBearing(AbstractObservationModel):
         return jnp.all(jnp.isfinite(z), axis=-1) & (z[..., 0] >= 0)
 
     def footprint(self):
-        return self.max_range * 2.0 * self.half_fov
+        return (self.max_range - self.min_range) * 2.0 * self.half_fov
 
     def residual(self, z, z_pred):
         nu = z - z_pred
@@ -79,6 +90,8 @@ class RangeBearing(AbstractObservationModel):
         d2 = jnp.sum(d * d, axis=-1)
         bearing = wrap_angle(jnp.arctan2(d[..., 1], d[..., 0]) - pose[2])
         in_range = d2 < self.max_range**2
+        if self.min_range > 0:
+            in_range = in_range & (d2 >= self.min_range**2)
         if self.half_fov >= float(jnp.pi):
             return in_range
         return in_range & (jnp.abs(bearing) < self.half_fov)

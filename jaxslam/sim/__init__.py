@@ -8,3 +8,4 @@ from ._simulate import (
     simulate as simulate,
     simulate_epoch as simulate_epoch,
 )
+from ._twin import Twin as Twin

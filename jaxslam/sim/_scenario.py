@@ -41,8 +41,19 @@ DEFAULTS: dict[str, Any] = {
     "motion_params": {},  # its parameters, other than the bicycle's `wheelbase`
     "max_turn_rate_deg": 30.0,  # deg/s: the turn-rate waypoint controller's limit
     "turn_gain": 1.0,  # 1/s: its turn rate per radian of heading error
+    # The sensor as users have it (the defaults: the reference's perfect sensor).
+    "min_range": 0.0,  # m: nearer landmarks are not seen
+    "detection_prob": 1.0,  # each visible landmark is detected with this probability
+    "clutter_rate": 0.0,  # mean false alarms per scan (Poisson), uniform over the footprint
+    "clutter_slots": 0,  # padded false-alarm slots per scan (0: enough, see `clutter_slots`)
+    "outlier_prob": 0.0,  # a detection's noise is `outlier_scale` times larger
+    "outlier_scale": 10.0,
 }
 _INT_KEYS = {"obs_every", "loops"}
+# Keys that may be 0 (with their bounds checked in `_check_sensor`).
+_NONNEG_KEYS = {"gate_accept", "gate_new", "min_range", "clutter_rate", "outlier_prob"}
+# The clutter tail a scan's padded slots must hold: P(more false alarms than slots) below this.
+CLUTTER_TAIL = 1e-6
 _SPECIAL_KEYS = {"start_pose", "motion", "motion_params"}
 
 
@@ -119,7 +130,7 @@ class Scenario(eqx.Module):
         t_used = num_epochs * p["obs_every"]
         poses, controls = poses[: t_used + 1], controls[:t_used]
         # The landmarks visible at each epoch depend only on the true pose: count the most.
-        sensor = RangeBearing(p["max_range"], math.radians(p["half_fov_deg"]))
+        sensor = _sensor(p)
         epoch_poses = poses[p["obs_every"] :: p["obs_every"]]
         vis = np.asarray(
             jax.vmap(sensor.visible, (0, None))(jnp.asarray(epoch_poses), jnp.asarray(lm))
@@ -130,7 +141,8 @@ class Scenario(eqx.Module):
                 f"(max_range {p['max_range']} m, half_fov_deg {p['half_fov_deg']}) along the "
                 "course: the course leaves no observation"
             )
-        max_obs = max(int(vis.sum(axis=1).max(initial=0)), 1)
+        # Observation slots: the most landmarks visible at once, then the false-alarm slots.
+        max_obs = max(int(vis.sum(axis=1).max(initial=0)), 1) + _clutter_slots(p)
         return cls(
             landmarks=jnp.asarray(lm),
             waypoints=jnp.asarray(wp),
@@ -184,7 +196,37 @@ class Scenario(eqx.Module):
         return entry.name, {k: float(v) for k, v in values.items()}
 
     def sensor(self) -> RangeBearing:
-        return RangeBearing(self.params["max_range"], math.radians(self.params["half_fov_deg"]))
+        return _sensor(self.params)
+
+    # -- what a Monte Carlo study reads of a simulated world (`Twin` has the same) ---------------
+    @property
+    def start_pose(self) -> Float[Array, " 3"]:
+        """The true (and the filters' initial) pose."""
+        return jnp.asarray(self.params["start_pose"], dtype=self.course_poses.dtype)
+
+    @property
+    def epoch_poses(self) -> np.ndarray:
+        """The true pose at each observation epoch, ``(K, 3)``."""
+        S = self.steps_per_epoch
+        return np.asarray(self.course_poses)[S::S][: self.num_epochs]
+
+    def simulate(self, key, noise: NoiseParams | None = None):
+        """One simulated run (`jaxslam.simulate`)."""
+        from ._simulate import simulate
+
+        return simulate(key, self, noise)
+
+    @property
+    def clutter_slots(self) -> int:
+        """The padded false-alarm slots of each scan (the last ones): ``clutter_slots``, or
+        where that is 0 the fewest that hold the Poisson number of false alarms but for a tail
+        below `CLUTTER_TAIL` (a draw beyond them is cut to them)."""
+        return _clutter_slots(self.params)
+
+    @property
+    def landmark_slots(self) -> int:
+        """The observation slots of landmark detections (the first ones)."""
+        return self.max_obs - self.clutter_slots
 
     def noise(self) -> NoiseParams:
         """The true simulation noise (per-step control sigmas, observation sigmas)."""
@@ -241,6 +283,14 @@ def _plain(v):
     if isinstance(v, dict):
         return {k: _plain(x) for k, x in v.items()}
     return list(v) if isinstance(v, tuple) else v
+
+
+def _sensor(p) -> RangeBearing:
+    return RangeBearing(p["max_range"], math.radians(p["half_fov_deg"]), p["min_range"])
+
+
+def _clutter_slots(p) -> int:
+    return p["clutter_slots"] or clutter_slots_for(p["clutter_rate"])
 
 
 def _motion_model(p) -> AbstractMotionModel:
@@ -351,14 +401,68 @@ def _validate_params(p: dict[str, Any]) -> dict[str, Any]:
                 raise ValueError(f"Scenario: `{k}` must be a positive integer, got {v!r}")
             v = int(v)
         else:
+            if k == "clutter_slots":
+                if int(v) != v or v < 0:
+                    raise ValueError(
+                        f"Scenario: `clutter_slots` must be an integer >= 0, got {v!r}"
+                    )
+                out[k] = int(v)
+                continue
             v = float(v)
-            nonneg = k in ("gate_accept", "gate_new")
+            nonneg = k in _NONNEG_KEYS
             if (v < 0) if nonneg else (v <= 0):
                 raise ValueError(f"Scenario: `{k}` must be {'>= 0' if nonneg else '> 0'}, got {v}")
         out[k] = v
     if out["gate_new"] < out["gate_accept"]:
         raise ValueError("Scenario: gate_new must be >= gate_accept")
+    _check_sensor(out)
     return out
+
+
+def _check_sensor(p: dict[str, Any]) -> None:
+    """The realistic-sensor parameters: bounds, and enough false-alarm slots."""
+    if not p["min_range"] < p["max_range"]:
+        raise ValueError(
+            f"Scenario: min_range ({p['min_range']} m) must be below max_range ({p['max_range']} m)"
+        )
+    if not p["detection_prob"] <= 1:
+        raise ValueError(f"Scenario: detection_prob must be in (0, 1], got {p['detection_prob']}")
+    if not p["outlier_prob"] < 1:
+        raise ValueError(f"Scenario: outlier_prob must be in [0, 1), got {p['outlier_prob']}")
+    if not p["outlier_scale"] >= 1:
+        raise ValueError(f"Scenario: outlier_scale must be >= 1, got {p['outlier_scale']}")
+    rate, slots = p["clutter_rate"], p["clutter_slots"]
+    if slots and rate > 0:
+        tail = poisson_tail(rate, slots)
+        if tail >= CLUTTER_TAIL:
+            raise ValueError(
+                f"Scenario: more false alarms than slots: with clutter_rate {rate} per scan, "
+                f"P(more than clutter_slots={slots}) = {tail:.3g} per scan (must be below "
+                f"{CLUTTER_TAIL:g}); use clutter_slots >= {clutter_slots_for(rate)} (or 0: "
+                "chosen so)"
+            )
+    if slots and rate == 0:
+        raise ValueError(f"Scenario: clutter_slots {slots} given but clutter_rate is 0")
+
+
+def poisson_tail(rate: float, n: int) -> float:
+    """``P(N > n)`` for ``N ~ Poisson(rate)``."""
+    term = cdf = math.exp(-rate)
+    for k in range(1, n + 1):
+        term *= rate / k
+        cdf += term
+    return max(1.0 - cdf, 0.0)
+
+
+def clutter_slots_for(rate: float) -> int:
+    """The fewest padded slots that hold a scan's false alarms but for a tail below
+    `CLUTTER_TAIL` (0 without clutter)."""
+    if rate <= 0:
+        return 0
+    n = 0
+    while poisson_tail(rate, n) >= CLUTTER_TAIL:
+        n += 1
+    return n
 
 
 def _drive(
