@@ -44,7 +44,8 @@ class MonteCarloResult:
     - `per_run`: ``failed``, ``result`` (a `RESULTS` index), ``ate``, ``landmark_rmse``,
       ``nis_sum``, ``nis_count``, ``assoc_total``, ``assoc_correct``, ``assoc_discarded``,
       the association outcomes (`association_outcomes`: ``assoc_real``, ``assoc_right``,
-      ``assoc_wrong``, ``assoc_missed``, ``assoc_clutter``, ``assoc_spurious``), ``landmarks``, ``nees_degenerate`` (epochs whose pose covariance is degenerate,
+      ``assoc_wrong``, ``assoc_missed``, ``assoc_clutter``, ``assoc_spurious``),
+      ``landmarks``, ``nees_degenerate`` (epochs whose pose covariance is degenerate,
       `jaxslam.metrics.degenerate_covariance`), and per RPE delta ``D`` (``1m``, ``5m``, ``10m``,
       ``1s``, ``10s``; pairs along the true course, `jaxslam.evaluation.rpe_pairs`)
       ``rpe_translation_D`` (m) and ``rpe_rotation_deg_D``, each the RMSE over the run's pairs;

@@ -831,8 +831,12 @@ CLI_CASES = {  # id -> (argv, expected in the message: a file basename or option
     ),
     "montecarlo-resample-unknown": ([*MC, "--resample", "best"], Expect(text=("--resample",))),
     "montecarlo-association-unknown": (
-        [*MC, "--association", "jcbb"],
+        [*MC, "--association", "hungarian"],
         Expect(text=("--association",)),
+    ),
+    "montecarlo-jcbb-fastslam": (
+        [*MC, "--filter", "fastslam1", "--association", "jcbb"],
+        Expect(text=("association",)),
     ),
     "montecarlo-capacity-zero": (
         [*MC, "--capacity", "0"],

@@ -185,9 +185,8 @@ def _recover(nn_problem, start):
     return res, got / truth
 
 
-@pytest.mark.parametrize(
-    "start", [pytest.param(s, marks=[] if s == "x1/3" else pytest.mark.slow) for s in STARTS]
-)
+@pytest.mark.slow
+@pytest.mark.parametrize("start", STARTS)
 def test_nn_tuning_recovers_the_truth_from_any_start(nn_problem, start):
     """Nearest neighbour at the reference gates, 4 runs of 500 epochs whose true sigmas are
     the reference's x (1.6, 0.6, 0.6, 1.6): from the reference sigmas and from x1/3, x3 and
