@@ -290,19 +290,27 @@ def _simulate_chunk(scn_static, sim_noise, scn_dyn, keys):
     return jax.vmap(lambda key: scenario.simulate(jr.split(key)[0], sim_noise))(keys)
 
 
+_START_STREAM = 0x57A7  # the fold-in of a run's key that draws its initial estimate
+
+
 def _filter_chunk(filt_static, scn_static, dyn, keys, data):
     filt_dyn, params, scn_dyn = dyn
     filt = eqx.combine(filt_dyn, filt_static)
     scenario = eqx.combine(scn_dyn, scn_static)
-    pose0 = scenario.start_pose
+    pose0, cov0 = scenario.start_pose, scenario.start_cov  # the covariance is concrete
 
     def one(key, data):
         k_filt = jr.split(key)[1]  # [0] simulated the run
+        init = pose0
+        if np.any(cov0):  # each run's initial estimate drawn from the initial covariance
+            eps = jr.normal(jr.fold_in(key, _START_STREAM), (3,), pose0.dtype)
+            init = pose0 + jnp.asarray(np.sqrt(np.diag(cov0)), pose0.dtype) * eps
         return run_filter_unjitted(
             filt,
             params,
             data.measurements,
-            init_pose=pose0,
+            init_pose=init,
+            init_cov=jnp.asarray(cov0, pose0.dtype) if np.any(cov0) else None,
             key=k_filt if filt.needs_key else None,
             saveat=SaveAt(pose=True, info=True),
             throw=False,

@@ -133,7 +133,36 @@ def figure_eight(
     return Scenario.create(lm, wp, **params)
 
 
-BUILT_IN = {"loop": loop, "circle": circle, "figure_eight": figure_eight}
+def stationary(
+    num_landmarks: int = 6,
+    duration: float = 100.0,
+    start_std: tuple[float, float, float] = (0.1, 0.1, 5.0),
+    **params,
+) -> Scenario:
+    """Julier & Uhlmann's stationary vehicle (ICRA 2001, "A counter example to the theory of
+    simultaneous localization and map building"): the reference bicycle stands still at the
+    origin for `duration` seconds, every true control ``(V, G) = (0, 0)`` (a control program),
+    with a negligible control noise (1e-9 m/s and 1e-7 deg per step: the filter's must be
+    positive), and re-observes `num_landmarks` landmarks spread over +-80 deg of bearing at
+    6-25 m (deterministic: a golden-ratio sequence of ranges) with the reference sensor.
+    Each run's filter starts from an estimate drawn from `start_std` (m, m, deg). Nothing it
+    sees fixes the global frame, so a consistent filter keeps its heading variance at the
+    initial one; the standard EKF's falls (it becomes over-confident). Known association
+    (``association="known"``) is the published setting."""
+    b = np.radians(np.linspace(-80, 80, num_landmarks))
+    r = 6 + 19 * ((np.arange(num_landmarks) * (math.sqrt(5) - 1) / 2) % 1.0)
+    lm = np.stack([r * np.cos(b), r * np.sin(b)], axis=1)
+    kw = dict(sigma_v=1e-9, sigma_steer_deg=1e-7, start_std=list(start_std))
+    kw.update(params)
+    return Scenario.create(lm, program=[[duration, 0.0, 0.0]], **kw)
+
+
+BUILT_IN = {
+    "loop": loop,
+    "circle": circle,
+    "figure_eight": figure_eight,
+    "stationary": stationary,
+}
 """The built-in scenarios by name (`jaxslam montecarlo --scenario NAME`)."""
 
 

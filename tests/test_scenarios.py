@@ -150,6 +150,8 @@ def test_a_simulated_unicycle_log_replays_like_the_simulator(tmp_path):
         ({"waypoints": np.zeros((0, 2))}, "not neither"),
         ({"program": [[0.1, 1.0, 0.0]]}, "shorter than one observation epoch"),
         ({"program": [[10.0, 0.0, 0.0]], "landmarks": [[500.0, 0.0]]}, "leaves no observation"),
+        ({"start_std": [0.1, -0.1, 1.0]}, r"start_std must be 3 finite numbers >= 0"),
+        ({"start_std": [0.1, 1.0]}, r"start_std must be 3 finite numbers >= 0"),
     ],
 )
 def test_bad_scenarios_are_refused_by_name(kwargs, match):
@@ -185,3 +187,32 @@ def test_on_the_circle_the_standard_ekf_leaves_the_nees_band_and_fej_stays():
     a, lo, hi = out["fej"]
     assert np.mean((a >= lo) & (a <= hi)) > 0.9
     assert np.mean(a[late]) < hi
+
+
+def test_each_run_starts_from_an_estimate_drawn_from_the_initial_covariance():
+    """The stationary vehicle with a 1 s program: at the first epoch the 400 runs' average pose
+    NEES lies in its 95 % band (the initial errors have the filter's covariance), and the runs
+    start from different estimates."""
+    scn = js.scenarios.stationary(duration=1.0)
+    np.testing.assert_allclose(np.diag(scn.start_cov), [0.01, 0.01, math.radians(5.0) ** 2])
+    f = js.EKFSLAM.from_scenario(scn, association="known")
+    res = js.montecarlo(f, scn.noise(), scn, runs=400, key=jr.key(0))
+    lo, hi = js.metrics.nees_band(400, 3)
+    assert lo <= res.anees_pose[0] <= hi, res.anees_pose[0]
+    assert np.abs(res.example["pose"][0] - np.asarray(scn.start_pose)).max() > 1e-3
+
+
+@pytest.mark.slow
+def test_the_stationary_vehicle_fools_the_standard_ekf_only():
+    """Julier & Uhlmann's stationary vehicle, 100 runs, known association: the standard EKF's
+    heading variance falls far below the initial one (8 % measured) and its NEES leaves the
+    band; FEJ keeps the variance and stays in the band."""
+    scn = js.scenarios.stationary()
+    out = {}
+    for name in ("ekf", "ekf-fej"):
+        f = js.make_filter(name, scn, association="known")
+        res = js.montecarlo(f, scn.noise(), scn, runs=100, key=jr.key(0))
+        ratio = res.example["pose_cov"][-1][2, 2] / scn.start_cov[2, 2]
+        out[name] = (ratio, res.summary()["fraction_inside_band"])
+    assert out["ekf"][0] < 0.25 and out["ekf"][1] < 0.2
+    assert abs(out["ekf-fej"][0] - 1) < 0.01 and out["ekf-fej"][1] > 0.9

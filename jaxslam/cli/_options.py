@@ -56,8 +56,8 @@ def scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--scenario",
         metavar="NAME|JSON",
-        help="a built-in scenario (loop, circle, figure_eight) or a JSON file of a whole "
-        "scenario (landmarks, waypoints or program, parameters)",
+        help="a built-in scenario (loop, circle, figure_eight, stationary) or a JSON file of a "
+        "whole scenario (landmarks, waypoints or program, parameters)",
     )
     g.add_argument("--landmarks", metavar="CSV", help="landmark CSV with header x,y")
     g.add_argument("--waypoints", metavar="CSV", help="waypoint CSV with header x,y")

@@ -37,6 +37,8 @@ DEFAULTS: dict[str, Any] = {
     "switch_distance": 1.0,  # m
     "loops": 1,
     "start_pose": [0.0, 0.0, 0.0],
+    # The filters' initial pose std (m, m, deg): each run's initial estimate is drawn from it.
+    "start_std": [0.0, 0.0, 0.0],
     "motion": "bicycle",  # a registered motion model (`jaxslam.models.motion_model_registry`)
     "motion_params": {},  # its parameters, other than the bicycle's `wheelbase`
     "max_turn_rate_deg": 30.0,  # deg/s: the turn-rate waypoint controller's limit
@@ -54,7 +56,7 @@ _INT_KEYS = {"obs_every", "loops"}
 _NONNEG_KEYS = {"gate_accept", "gate_new", "min_range", "clutter_rate", "outlier_prob"}
 # The clutter tail a scan's padded slots must hold: P(more false alarms than slots) below this.
 CLUTTER_TAIL = 1e-6
-_SPECIAL_KEYS = {"start_pose", "motion", "motion_params"}
+_SPECIAL_KEYS = {"start_pose", "start_std", "motion", "motion_params"}
 
 
 class Scenario(eqx.Module):
@@ -203,6 +205,13 @@ class Scenario(eqx.Module):
     def start_pose(self) -> Float[Array, " 3"]:
         """The true (and the filters' initial) pose."""
         return jnp.asarray(self.params["start_pose"], dtype=self.course_poses.dtype)
+
+    @property
+    def start_cov(self) -> np.ndarray:
+        """The filters' initial pose covariance ``diag(start_std)^2`` (heading in rad): a
+        study draws each run's initial estimate from ``N(start_pose, start_cov)``."""
+        sx, sy, sh = self.params["start_std"]
+        return np.diag([sx * sx, sy * sy, math.radians(sh) ** 2])
 
     @property
     def epoch_poses(self) -> np.ndarray:
@@ -391,6 +400,14 @@ def _validate_params(p: dict[str, Any]) -> dict[str, Any]:
             if sp.shape != (3,) or not np.all(np.isfinite(sp)):
                 raise ValueError(f"Scenario: start_pose must be 3 finite numbers, got {v!r}")
             out[k] = tuple(float(x) for x in sp)
+            continue
+        if k == "start_std":
+            sd = np.asarray(v, dtype=float)
+            if sd.shape != (3,) or not np.all(np.isfinite(sd)) or np.any(sd < 0):
+                raise ValueError(
+                    f"Scenario: start_std must be 3 finite numbers >= 0 (m, m, deg), got {v!r}"
+                )
+            out[k] = tuple(float(x) for x in sd)
             continue
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise ValueError(f"Scenario: parameter `{k}` must be a number, got {v!r}")

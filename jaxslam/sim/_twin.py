@@ -149,6 +149,11 @@ class Twin(eqx.Module):
     def start_pose(self) -> Float[Array, " 3"]:
         return self.start
 
+    @property
+    def start_cov(self) -> np.ndarray:
+        """The filters start at the course's start, known exactly."""
+        return np.zeros((3, 3))
+
     def noise(self) -> NoiseParams:
         return self.true_noise
 
