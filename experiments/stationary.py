@@ -59,10 +59,9 @@ LABELS = {
 
 
 def landmarks_around(n):
-    """``n`` landmarks spread in bearing over +-80 deg at ranges 6..25 m (deterministic)."""
-    b = np.radians(np.linspace(-80, 80, n))
-    r = 6 + 19 * ((np.arange(n) * (math.sqrt(5) - 1) / 2) % 1.0)
-    return np.stack([r * np.cos(b), r * np.sin(b)], axis=1)
+    """``n`` landmarks spread in bearing over +-80 deg at ranges 6..25 m (deterministic): the
+    built-in `jaxslam.scenarios.stationary`'s."""
+    return np.asarray(js.scenarios.stationary(num_landmarks=n).landmarks)
 
 
 def measurements(key, sensor, pose, lms, K, obs_std):

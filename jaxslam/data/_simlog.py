@@ -48,30 +48,36 @@ def simulation_log(scenario, sim, *, with_ids: bool = True) -> Log:
     within = np.concatenate([np.zeros((dt.shape[0], 1)), np.cumsum(dt, axis=1)[:, :-1]], axis=1)
     t_steps = (t_prev[:, None] + within).ravel()
     keep = dt.ravel() > 0
-    valid = np.asarray(meas.valid)
-    z = np.asarray(meas.z, dtype=float)
-    ids = np.asarray(meas.ids)
-    obs_t, obs, obs_ids = [], [], []
-    for k in range(len(t_epoch)):
-        sel = np.nonzero(valid[k])[0]
-        if len(sel) == 0:
-            obs_t.append(t_epoch[k])
-            obs.append([math.nan, math.nan])
-            obs_ids.append(-1)
-            continue
-        obs_t.extend([t_epoch[k]] * len(sel))
-        obs.extend(z[k, sel].tolist())
-        obs_ids.extend(ids[k, sel].tolist())
+    obs_t, obs, obs_ids = scan_rows(t_epoch, meas)
     lm = np.asarray(scenario.landmarks, dtype=float)
     return Log(
         config=cfg,
         control_t=t_steps[keep],
         controls=controls[keep],
-        obs_t=np.asarray(obs_t),
-        obs=np.asarray(obs, dtype=float),
-        obs_ids=np.asarray(obs_ids, dtype=np.int64) if with_ids else None,
+        obs_t=obs_t,
+        obs=obs,
+        obs_ids=obs_ids if with_ids else None,
         groundtruth_t=t_epoch,
         groundtruth=np.asarray(truth.pose, dtype=float),
         landmarks=lm,
         landmark_ids=np.arange(len(lm)),
     )
+
+
+def scan_rows(t, meas, *, bearing_offset: float = 0.0):
+    """The observation rows of a log (``obs_t``, ``obs``, ``obs_ids``) from epochs of
+    `Measurements` at times `t`: one row per valid observation, a NaN row for a scan without
+    any; bearings in the file's convention (plus `bearing_offset`)."""
+    valid, z, ids = np.asarray(meas.valid), np.asarray(meas.z, dtype=float), np.asarray(meas.ids)
+    obs_t, obs, obs_ids = [], [], []
+    for k in range(len(t)):
+        sel = np.nonzero(valid[k])[0]
+        if len(sel) == 0:
+            obs_t.append(t[k])
+            obs.append([math.nan, math.nan])
+            obs_ids.append(-1)
+            continue
+        obs_t.extend([t[k]] * len(sel))
+        obs.extend((z[k, sel] + [0.0, bearing_offset]).tolist())
+        obs_ids.extend(ids[k, sel].tolist())
+    return np.asarray(obs_t), np.asarray(obs, dtype=float), np.asarray(obs_ids, dtype=np.int64)

@@ -182,7 +182,10 @@ def replica_log(log, twin, sim):
     ``landmarks.csv``. Replaying it gives the estimates the in-memory replica gives."""
     import dataclasses as dc
 
+    import jax
+
     from ..data import Log, read_log
+    from ..data._simlog import scan_rows
 
     if not isinstance(log, Log):
         log = read_log(log)
@@ -195,27 +198,16 @@ def replica_log(log, twin, sim):
     controls = np.asarray(meas.controls, dtype=float)[keep]
     scans = np.asarray(twin.is_scan)
     t = np.asarray(twin.t, dtype=float)
-    valid, z, ids = np.asarray(meas.valid), np.asarray(meas.z, float), np.asarray(meas.ids)
-    offset = log.config.bearing_offset
-    obs_t, obs, obs_ids = [], [], []
-    for k in np.nonzero(scans)[0]:
-        sel = np.nonzero(valid[k])[0]
-        if len(sel) == 0:  # a scan without detections
-            obs_t.append(t[k])
-            obs.append([math.nan, math.nan])
-            obs_ids.append(-1)
-            continue
-        obs_t.extend([t[k]] * len(sel))
-        obs.extend([[r, b + offset] for r, b in z[k, sel]])
-        obs_ids.extend(ids[k, sel].tolist())
+    at_scans = jax.tree.map(lambda a: np.asarray(a)[scans], meas)
+    obs_t, obs, obs_ids = scan_rows(t[scans], at_scans, bearing_offset=log.config.bearing_offset)
     lm = np.asarray(twin.landmarks, dtype=float)
     return Log(
         config=dc.replace(log.config, meta={**log.config.meta, "source": "jaxslam twin replica"}),
         control_t=starts,
         controls=controls,
-        obs_t=np.asarray(obs_t),
-        obs=np.asarray(obs, dtype=float),
-        obs_ids=np.asarray(obs_ids, dtype=np.int64),
+        obs_t=obs_t,
+        obs=obs,
+        obs_ids=obs_ids,
         groundtruth_t=t[scans],
         groundtruth=np.asarray(twin.poses, dtype=float)[scans],
         landmarks=lm,
