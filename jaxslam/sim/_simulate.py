@@ -48,7 +48,9 @@ def simulate_epoch(
     p = scenario.params
     # The sensor's imperfections draw from keys of their own, and only where switched on, so
     # the reference's perfect sensor gives the same numbers as it always has.
-    k_d, k_o, k_n, k_r, k_b = jr.split(jr.fold_in(key, _SENSOR_STREAM), 5)
+    imperfect = p["detection_prob"] < 1 or p["outlier_prob"] > 0 or scenario.clutter_slots
+    if imperfect:
+        k_d, k_o, k_n, k_r, k_b = jr.split(jr.fold_in(key, _SENSOR_STREAM), 5)
     visible = sensor.visible(pose, scenario.landmarks)
     if p["detection_prob"] < 1:
         visible = visible & (jr.uniform(k_d, visible.shape, dtype) < p["detection_prob"])
