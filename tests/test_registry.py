@@ -76,3 +76,15 @@ def test_a_class_of_ones_own_takes_its_constructor_keywords(scn):
     finally:
         del FILTERS["own"]
     assert "own" not in js.filters.filter_names()
+
+
+def test_the_command_lines_names_are_the_registries():
+    """`jaxslam._names` (the CLI's choices before JAX loads) lists what the registries hold."""
+    from jaxslam import _names
+    from jaxslam.jobs import tune
+
+    assert tuple(FILTERS) == _names.FILTERS
+    assert js.filters.filter_names(simulation=False) == _names.LOG_FILTERS
+    assert tuple(js.filters.RESAMPLERS) == _names.RESAMPLERS
+    assert tuple(js.filters.ASSOCIATIONS) == _names.ASSOCIATIONS
+    assert tuple(tune.SOLVERS) == _names.SOLVERS

@@ -187,14 +187,57 @@ def test_a_differentiated_run_stores_no_covariance_sized_mask():
 
 
 def test_importing_the_package_loads_no_job_plot_or_cli():
-    """The package face imports the library only: the jobs, the benchmarks, the CLI and
-    matplotlib load on first use (``jaxslam.jobs.replay`` and ``jaxslam.plot`` as attributes)."""
+    """The package face loads on first use: ``import jaxslam`` imports neither JAX nor the
+    jobs, the benchmarks, the CLI or matplotlib; a name (``jaxslam.EKFSLAM``) imports the
+    library, still without the application layer (``jaxslam.jobs.replay`` and
+    ``jaxslam.plot`` as attributes)."""
     code = (
         "import sys, jaxslam\n"
         "late = ['jaxslam.jobs', 'jaxslam.bench', 'jaxslam.cli', 'jaxslam.plot', 'matplotlib']\n"
+        "print(sorted(m for m in ['jax', 'numpy', *late] if m in sys.modules))\n"
+        "from jaxslam import EKFSLAM\n"
+        "assert jaxslam.EKFSLAM is EKFSLAM is jaxslam.filters.EKFSLAM and 'jax' in sys.modules\n"
         "print(sorted(m for m in late if m in sys.modules))\n"
         "print(jaxslam.jobs.replay.__name__, jaxslam.plot.__name__)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split("\n")[:2] == ["[]", "jaxslam.jobs.replay jaxslam.plot"]
+    assert out.stdout.split("\n")[:3] == ["[]", "[]", "jaxslam.jobs.replay jaxslam.plot"]
+
+
+def test_every_public_name_resolves():
+    """Each name of ``jaxslam.__all__`` is the object of the module the face names for it."""
+    import importlib
+
+    for name in js.__all__:
+        module, attr = js._PUBLIC[name]
+        want = importlib.import_module(f"jaxslam.{module}")
+        assert getattr(js, name) is (want if attr is None else getattr(want, attr)), name
+    assert set(js.__all__) <= set(dir(js))
+    with pytest.raises(AttributeError, match="no attribute 'EKFSlam'"):
+        js.EKFSlam  # noqa: B018
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--help"],
+        ["replay", "--help"],
+        ["montecarlo", "--filter", "bogus"],
+        ["tune", "--seed", "x"],
+    ],
+)
+def test_help_and_argument_errors_import_no_jax(argv):
+    """``jaxslam --help`` and an argument error answer before JAX (or numpy) loads."""
+    code = (
+        "import sys\n"
+        "from jaxslam.cli import main\n"
+        "try:\n"
+        f"    main({argv!r})\n"
+        "except SystemExit as e:\n"
+        "    print('exit', e.code, file=sys.stderr)\n"
+        "print(sorted(m for m in ('jax', 'numpy', 'equinox', 'matplotlib') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.stdout.strip().split("\n")[-1] == "[]", out.stdout
+    assert f"exit {0 if '--help' in argv else 2}" in out.stderr

@@ -10,7 +10,7 @@ import os
 import sys
 import time
 
-from ..filters import filter_names, make_filter, resampler_names
+from .. import _names
 
 # -- argument types: a bad value is an argparse error (exit code 2) naming the option ----------
 
@@ -51,6 +51,22 @@ nonneg_float = float_in(0.0, what="a finite number >= 0")
 fraction = float_in(0.0, 1.0, open_lo=True, what="a number in (0, 1]")
 
 
+def filter_choices(*, simulation: bool = True) -> tuple[str, ...]:
+    """The ``--filter`` choices: `jaxslam.filters.filter_names` where the registry is loaded (a
+    program that registered a filter of its own before calling `jaxslam.cli.main`), else the
+    built-in names, without importing JAX."""
+    filters = sys.modules.get("jaxslam.filters")
+    if filters is not None:
+        return filters.filter_names(simulation=simulation)
+    return _names.FILTERS if simulation else _names.LOG_FILTERS
+
+
+def resampler_choices() -> tuple[str, ...]:
+    """The ``--resample`` choices, as `filter_choices`."""
+    filters = sys.modules.get("jaxslam.filters")
+    return filters.resampler_names() if filters is not None else _names.RESAMPLERS
+
+
 def scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario (default: the embedded loop)")
     g.add_argument(
@@ -80,7 +96,7 @@ def filter_args(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--filter",
         default="ekf",
-        choices=filter_names(),
+        choices=filter_choices(),
         help="the SLAM filter (default ekf): EKF-SLAM, the iterated EKF, first-estimates "
         "Jacobians (FEJ), Jacobians at the truth (ideal, simulation only), FastSLAM 1.0/2.0",
     )
@@ -95,7 +111,7 @@ def filter_args(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--resample",
         default="systematic",
-        choices=resampler_names(),
+        choices=resampler_choices(),
         help="FastSLAM resampling scheme",
     )
     g.add_argument(
@@ -107,11 +123,11 @@ def filter_args(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--association",
         default="nn",
-        choices=["known", "nn", "jcbb"],
+        choices=_names.ASSOCIATIONS,
         help="data association: the true ids, nearest neighbour, or joint compatibility branch "
         "and bound (EKFs only) (default nn)",
     )
-    g.add_argument("--update", default="batch", choices=["batch", "sequential"])
+    g.add_argument("--update", default="batch", choices=_names.UPDATES)
     g.add_argument(
         "--capacity", type=positive_int, help="landmark slots (default: number of landmarks)"
     )
@@ -161,6 +177,8 @@ def build_scenario(args):
 
 def build_filter(args, scenario):
     """The filter the options name (`jaxslam.filters.make_filter`), on `scenario`."""
+    from ..filters import make_filter
+
     iterations = getattr(args, "iterations", None)
     if iterations is not None and args.filter != "iekf":
         raise ValueError("--iterations goes with --filter iekf")
@@ -243,7 +261,7 @@ def cpu_devices_args(p: argparse.ArgumentParser) -> None:
 
 COMPILE_CACHE_ENV = "JAXSLAM_COMPILE_CACHE"
 _CACHE_OFF = ("off", "none", "0", "false", "no", "")
-_CACHE_MIN_COMPILE_SECONDS = 0.5  # quicker programs are not stored
+_CACHE_MIN_COMPILE_SECONDS = 0.0  # store every program, the small ones too
 
 
 def default_compile_cache_dir() -> str:
@@ -269,8 +287,10 @@ def set_compile_cache(args) -> str | None:
 
     The cache is JAX's (``jax.config``'s ``jax_compilation_cache_dir``): an entry is keyed by
     the program, the compile options, the devices and the jax/jaxlib versions, so a changed
-    study, device count or install compiles afresh. Programs that compile in under
-    `_CACHE_MIN_COMPILE_SECONDS` are not stored. Delete the directory to empty it."""
+    study, device count or install compiles afresh. Every program is stored
+    (`_CACHE_MIN_COMPILE_SECONDS`): a replay's set-up and read-outs are some thirty small
+    programs of 20-30 ms each, which together cost more than the filter's. Delete the directory
+    to empty it."""
     import jax
 
     setting = args.compile_cache

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from .. import _names
 from . import _options as o
 
 ORDER = 7
@@ -10,15 +11,13 @@ OUTPUTS = [("out", "dir", "--out")]
 
 
 def add_arguments(p) -> None:
-    from ..jobs.replay import ASSOCIATIONS, FILTERS
-
     p.add_argument("log", help="log folder (log.json, controls.csv, observations.csv, ...)")
-    p.add_argument("--filter", default="ekf", choices=FILTERS)
-    p.add_argument("--association", default="nn", choices=ASSOCIATIONS)
+    p.add_argument("--filter", default="ekf", choices=o.filter_choices(simulation=False))
+    p.add_argument("--association", default="nn", choices=_names.ASSOCIATIONS)
     p.add_argument("--capacity", type=o.positive_int)
     p.add_argument("--particles", type=o.positive_int, default=100)
     p.add_argument("--seed", type=o.seed, default=0)
-    p.add_argument("--update", default="batch", choices=["batch", "sequential"])
+    p.add_argument("--update", default="batch", choices=_names.UPDATES)
     p.add_argument(
         "--gate-accept", type=o.nonneg_float, help="NIS gate to associate (default: log's, 4)"
     )

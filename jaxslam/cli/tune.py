@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import time
 
+from .. import _names
 from . import _options as o
 from ._exit import EXIT_FAILED, EXIT_OK
 
@@ -21,8 +22,6 @@ OUTPUTS = [("out", "dir", "--out")]
 
 
 def add_arguments(p) -> None:
-    from ..jobs.tune import SOLVERS
-
     p.add_argument("log", nargs="?", help="a log folder to tune on (default: simulate)")
     p.add_argument(
         "--seconds",
@@ -59,7 +58,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=o.seed, default=0)
     p.add_argument(
         "--association",
-        choices=["known", "nn", "jcbb"],
+        choices=_names.ASSOCIATIONS,
         help="default: known for simulated runs, nn for a log",
     )
     p.add_argument(
@@ -83,7 +82,7 @@ def add_arguments(p) -> None:
         default=0.0,
         help="LOG, --loss nees: the ground truth's own standard deviation (m)",
     )
-    p.add_argument("--solver", default="bfgs", choices=list(SOLVERS))
+    p.add_argument("--solver", default="bfgs", choices=_names.SOLVERS)
     p.add_argument(
         "--max-iterations",
         "--max-steps",

@@ -15,7 +15,7 @@ import jax.random as jr
 import numpy as np
 import optimistix as optx
 
-from .. import metrics, plot
+from .. import _names, metrics, plot
 from .._io import write_json
 from .._version import __version__
 from .._xla import filter_jit
@@ -272,7 +272,7 @@ few per cent with any change of the noise (other associations, other linearisati
 on a simulated log, the correct speed scale fitted on 60 s moved it by +3.5 %); what the check
 guards against is a fit that breaks the replay (on Victoria Park, ATE x20-x50 and a full map)."""
 
-LOG_LOSSES = ("nll", "ate", "nees")
+LOG_LOSSES = _names.LOG_LOSSES
 """The losses `tune_log` fits: the likelihood of all observations, or (with ground truth)
 the aligned trajectory error or the position NEES's consistency."""
 
@@ -339,7 +339,7 @@ def tune_log(
     from .replay import ReplayOptions, _setup
 
     _check_solver("tune_log", solver)
-    if association not in ("known", "nn", "jcbb"):
+    if association not in _names.ASSOCIATIONS:
         raise ValueError(
             f"tune_log: association must be 'known', 'nn' or 'jcbb', got {association!r}"
         )
