@@ -39,13 +39,14 @@ from typing import Any
 
 import numpy as np
 
+from .. import _names
 from .._io import atomic_path, jsonable, write_json
 from .._xla import filter_compiler_options
 from ..evaluation import Estimates, evaluate_log, short_summary, write_evaluation, write_tum
 from ..filters import filter_names
 
 FILTERS = filter_names(simulation=False)  # a log has no truth for the ideal EKF
-ASSOCIATIONS = ("known", "nn", "jcbb")
+ASSOCIATIONS = _names.ASSOCIATIONS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -356,35 +357,6 @@ def write_map_csv(path: str, res: ReplayResult) -> None:
                 fh.write(f"{j},{','.join(repr(float(v)) for v in vals)},{'' if tid < 0 else tid}\n")
 
 
-def _plot_nis(path: str, res: ReplayResult, gate: float, expected: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    upd = res.assoc >= 0
-    k, slot = np.nonzero(upd)
-    fig, ax = plt.subplots(figsize=(9, 4))
-    ax.plot(res.t[k], res.nis[k, slot], ".", ms=1.0, color="tab:blue", alpha=0.4, label="NIS")
-    m = upd.sum(axis=1)
-    per = np.where(m > 0, np.where(upd, res.nis, 0).sum(axis=1) / np.maximum(m, 1), np.nan)
-    ok = np.isfinite(per)
-    if ok.sum() > 0:
-        w = max(1, min(100, int(ok.sum()) // 20))
-        run = np.convolve(per[ok], np.ones(w) / w, mode="same")
-        ax.plot(res.t[ok], run, color="tab:red", lw=1.2, label=f"mean over {w} epochs")
-    ax.axhline(gate, color="k", lw=0.8, ls=":", label=f"gate {gate:g}")
-    ax.axhline(expected, color="tab:green", lw=1, ls="--", label=f"consistent mean {expected:.2f}")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("NIS (2 dof)")
-    ax.set_title("Innovation consistency of the updates")
-    ax.legend(loc="upper right", fontsize=8)
-    ax.grid(alpha=0.3)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
-
-
 def replay_job(
     log_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -465,7 +437,16 @@ def replay_job(
             d = log.groundtruth[:, :2] - np.array([a["tx"], a["ty"]])
             gt_in_map = d @ np.array([[c, -s_], [s_, c]])
         _plot_map(out_dir, log, res, gt_in_map, summary)
-        _plot_nis(os.path.join(out_dir, "nis.png"), res, ga, nis["nis_mean_consistent_gated"])
+        from .. import plot
+
+        plot.update_nis(
+            os.path.join(out_dir, "nis.png"),
+            res.t,
+            res.nis,
+            res.assoc >= 0,
+            gate=ga,
+            expected=nis["nis_mean_consistent_gated"],
+        )
     return summary
 
 
