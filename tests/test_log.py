@@ -541,3 +541,48 @@ def test_known_association_maps_sparse_ids_to_dense_slots(tmp_path):
     )
     ids = np.array([0, 2, 1, -1])
     assert js.filters.compact_ids(ids)[1] is None  # already dense: left as they are
+
+
+@pytest.mark.parametrize("newline", ["\n", "\r\n"])
+def test_the_split_reader_is_the_csv_reader(tmp_path, newline):
+    """A table without quotes is split by `_split_rows` and converted column by column; the
+    same table with a quoted header cell goes through Python's CSV reader and the checked
+    cell-by-cell path: the two give the same columns, dtypes and line numbers."""
+    from jaxslam.data import _csv
+    from jaxslam.data._csv import _read_table
+
+    rng = np.random.default_rng(1)
+    body = ["# a comment", "", "t,range,bearing,id"]
+    for i in range(200):
+        r = "" if i % 17 == 0 else f" {rng.uniform(0, 50)!r}"
+        b = "" if i % 17 == 0 else f"{rng.uniform(-3, 3):.6e}\t"
+        ident = "" if i % 5 == 0 else str(int(rng.integers(0, 2**31 - 1)))
+        body.append(f"{i * 0.25},{r},{b},{ident}")
+        if i % 50 == 0:
+            body += ["  # note", " , , , "]
+    plain = newline.join(body) + newline
+    quoted = plain.replace("t,range,bearing,id", '"t",range,bearing,id')
+    kw = dict(integer=("id",), may_be_empty=("range", "bearing"))
+    got = []
+    for name, text in (("plain.csv", plain), ("quoted.csv", quoted)):
+        (tmp_path / name).write_bytes(text.encode())
+        got.append(_read_table(str(tmp_path / name), ("t", "range", "bearing"), ("id",), **kw))
+    (a, la), (b, lb) = got
+    np.testing.assert_array_equal(la, lb)
+    assert la[0] == 4 and len(la) == 200
+    for k in ("t", "range", "bearing", "id"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        assert a[k].dtype == b[k].dtype
+    assert np.isnan(a["range"][0]) and a["id"][0] == -1 and a["id"][1] >= 0
+    # the column converted at once (numpy) and cell by cell (`jaxslam._text`)
+    rows = [
+        r.split(",") for r in body[3:] if r and not r.lstrip().startswith("#") and r.strip(" ,")
+    ]
+    for j, (c, kind) in enumerate(
+        (("t", "float"), ("range", "float?"), ("bearing", "float?"), ("id", "int"))
+    ):
+        cells = [r[j] for r in rows]
+        fast = _csv._fast_column(cells, kind)
+        checked = _csv._checked_column("x.csv", c, cells, list(range(len(cells))), kind)
+        np.testing.assert_array_equal(fast, checked, err_msg=c)
+        assert fast.dtype == checked.dtype

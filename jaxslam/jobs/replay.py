@@ -37,6 +37,7 @@ import os
 import time
 from typing import Any
 
+import equinox as eqx
 import numpy as np
 
 from .. import _names
@@ -172,7 +173,8 @@ def replay(
     )
     est = Estimates.from_run(ep, trace, step_pose, step_cov, pose0, cov0)
     t3 = time.perf_counter()
-    means, covs, active, ids = filt.map_estimate(trace.final_state)
+    # one compiled read-out (op by op it is some twenty small programs, each compiled)
+    means, covs, active, ids = eqx.filter_jit(type(filt).map_estimate)(filt, trace.final_state)
     ids = F.original_ids(ids, st.pop("id_table", None))  # the log's own ids
     code = int(trace.result._value)
     dropped = int(np.asarray(trace.final_state.dropped))
