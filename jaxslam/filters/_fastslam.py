@@ -361,9 +361,13 @@ class FastSLAM(AbstractFilter):
             log_q = lw
         anc = _best_first(RESAMPLERS[self.resample](k_res, sg(log_q)), best)
         anc = jnp.where(do, anc, jnp.arange(P, dtype=jnp.int32))
-        take = lambda a: a[anc]
-        poses, means, covs, active, slot_id = jax.tree.map(
-            take, (poses, means, covs, active, slot_id)
+        # The maps are gathered only in an epoch that resamples (a single run's `cond` skips
+        # the copy of P x N slots; under `vmap` it is a select of the two, as before).
+        poses, means, covs, active, slot_id = jax.lax.cond(
+            do,
+            lambda t: jax.tree.map(lambda a: a[anc], t),
+            lambda t: t,
+            (poses, means, covs, active, slot_id),
         )
         origin = state.origin[anc]
         if self.resample_gradient == "stop_gradient":  # value -log P, gradient d log w_a
