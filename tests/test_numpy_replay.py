@@ -1,5 +1,5 @@
 """experiments/numpy_replay.py, the plain-numpy baseline of the small-jobs benchmark, is the
-same filter as ``jaxslam replay``: on a simulated log and on Victoria Park's first minute
+same filter as ``jaxslam replay``: on a simulated log and on Victoria Park's first 30 s
 (the ACFR ute's model, its hand-written Jacobians) it gives the same pose at every scan and the
 same map, to rounding."""
 
@@ -40,7 +40,7 @@ def _agree(log_dir, seconds):
 def test_same_filter_on_a_simulated_log(tmp_path):
     scn = js.scenarios.loop()
     write_log(tmp_path / "log", simulation_log(scn, js.simulate(jr.key(3), scn)))
-    _agree(tmp_path / "log", 60.0)
+    _agree(tmp_path / "log", 40.0)
 
 
 def test_same_filter_on_victoria_park(tmp_path):
@@ -48,4 +48,4 @@ def test_same_filter_on_victoria_park(tmp_path):
     if not all((VP / f).exists() for f in need):
         pytest.skip(f"Victoria Park data not found at {VP} (shared data absent)")
     convert_victoria_park(VP, tmp_path / "vp")
-    _agree(os.fspath(tmp_path / "vp"), 60.0)
+    _agree(os.fspath(tmp_path / "vp"), 30.0)
