@@ -1,20 +1,18 @@
 """experiments/numpy_replay.py, the plain-numpy baseline of the small-jobs benchmark, is the
-same filter as ``jaxslam replay``: on a simulated log and on Victoria Park's first 30 s
-(the ACFR ute's model, its hand-written Jacobians) it gives the same pose at every scan and the
-same map, to rounding."""
+same filter as ``jaxslam replay``: on a simulated log it gives the same pose at every scan and
+the same map, to rounding (Victoria Park's first 30 s, the ACFR ute's model with the script's
+hand-written Jacobians, are checked in tests/test_victoria.py with its converted log)."""
 
-import os
 import pathlib
 import sys
 
 import jax
 import jax.random as jr
 import numpy as np
-import pytest
 
 import jaxslam as js
 from jaxslam.data import read_log, simulation_log, write_log
-from jaxslam.jobs.replay import ReplayOptions, convert_victoria_park, replay
+from jaxslam.jobs.replay import ReplayOptions, replay
 
 jax.config.update("jax_enable_x64", True)
 
@@ -22,10 +20,8 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "experiments"))
 import numpy_replay  # noqa: E402
 
-VP = HERE.parents[1] / "shared" / "data" / "victoria_park"
 
-
-def _agree(log_dir, seconds):
+def agree_with_numpy_replay(log_dir, seconds):
     cfg, controls, obs = numpy_replay.read(log_dir, seconds)
     x, _, path = numpy_replay.replay(cfg, controls, obs)
     res = replay(read_log(log_dir).head(seconds), ReplayOptions(blocks=0))
@@ -40,12 +36,4 @@ def _agree(log_dir, seconds):
 def test_same_filter_on_a_simulated_log(tmp_path):
     scn = js.scenarios.loop()
     write_log(tmp_path / "log", simulation_log(scn, js.simulate(jr.key(3), scn)))
-    _agree(tmp_path / "log", 40.0)
-
-
-def test_same_filter_on_victoria_park(tmp_path):
-    need = ["aa3_dr.mat", "aa3_gpsx.mat", "tree_detections_rfs_slam/measurements.dat"]
-    if not all((VP / f).exists() for f in need):
-        pytest.skip(f"Victoria Park data not found at {VP} (shared data absent)")
-    convert_victoria_park(VP, tmp_path / "vp")
-    _agree(os.fspath(tmp_path / "vp"), 30.0)
+    agree_with_numpy_replay(tmp_path / "log", 40.0)

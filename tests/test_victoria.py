@@ -309,3 +309,14 @@ def test_the_ute_twin_of_victoria_park_is_its_dead_reckoning(vp_log):
     rep = js.simulate(jr.key(0), tw).measurements
     np.testing.assert_allclose(np.asarray(rep.controls)[real], u, rtol=0, atol=1e-9)
     assert int(np.asarray(rep.valid).sum()) > 100
+
+
+def test_the_numpy_replay_script_is_the_same_filter(vp_log):
+    """experiments/numpy_replay.py (the small-jobs benchmark's baseline, with its own ute
+    motion model and Jacobians) gives the replay's pose at every scan and its map."""
+    try:
+        from test_numpy_replay import agree_with_numpy_replay
+    except ImportError:  # e.g. --import-mode=importlib: the tests folder is not on sys.path
+        sys.path.insert(0, os.path.dirname(__file__))
+        from test_numpy_replay import agree_with_numpy_replay
+    agree_with_numpy_replay(os.fspath(vp_log[0]), 30.0)
