@@ -151,8 +151,6 @@ def figures(repeats: int, log_dir: str, seconds: float | None) -> dict[str, floa
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import numpy as np
-
     from jaxslam import plot
     from jaxslam.data import read_log
     from jaxslam.evaluation import evaluate_log
@@ -192,7 +190,6 @@ def figures(repeats: int, log_dir: str, seconds: float | None) -> dict[str, floa
     best["first figure, cold"] = rows["map.png"][0]
     best["landmarks on map"] = int(act.sum())
     best["scans"] = int(len(res.t))
-    del np
     return best
 
 

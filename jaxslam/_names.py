@@ -11,6 +11,6 @@ SIMULATION_ONLY_FILTERS = ("ekf-ideal",)  # needs the simulation's truth
 LOG_FILTERS = tuple(n for n in FILTERS if n not in SIMULATION_ONLY_FILTERS)
 RESAMPLERS = ("systematic", "stratified", "multinomial", "residual")
 ASSOCIATIONS = ("known", "nn", "jcbb")
-UPDATES = ("batch", "sequential")
+UPDATES = ("batch", "sequential")  # EKFSLAM's update_mode
 SOLVERS = ("bfgs", "lm")
 LOG_LOSSES = ("nll", "ate", "nees")

@@ -88,7 +88,7 @@ def slam_map(
         m = np.asarray(est_means)[act]
         ax.plot(m[:, 0], m[:, 1], "b.", ms=4, label="estimated landmarks")
         if est_covs is not None and len(m):
-            # one artist for all ellipses (an artist each costs a draw call each)
+            # one artist for all ellipses (an artist per ellipse is a draw call per ellipse)
             ellipses = ellipse_points(m, np.asarray(est_covs)[act])
             ax.add_collection(LineCollection(ellipses, colors="b", linewidths=0.6))
             ax.update_datalim(ellipses.reshape(-1, 2))

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jaxtyping import Array, Bool, Float, Int
 
+from .. import _names
 from .._misc import cholesky, solve_lower, substitute_lower, symmetrize, wrap_angle
 from .._solution import RESULTS
 from ..models import AbstractMotionModel, RangeBearing
@@ -309,7 +310,7 @@ class EKFSLAM(AbstractFilter):
         if int(capacity) != capacity or capacity < 1:
             raise ValueError(f"EKFSLAM: capacity must be a positive integer, got {capacity!r}")
         association = make_association("EKFSLAM", association, gate_accept, gate_new, _ASSOCIATIONS)
-        _check_choice("update_mode", update_mode, ("batch", "sequential"))
+        _check_choice("update_mode", update_mode, _names.UPDATES)
         _check_choice("form", form, ("cholesky", "joseph"))
         _check_choice("reverse_mode", reverse_mode, ("rules", "autodiff"))
         if not heading_std > 0:
