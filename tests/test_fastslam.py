@@ -422,6 +422,128 @@ def test_nearest_neighbour_association_and_overflow(scn, runs):
     np.testing.assert_allclose(f.map_estimate(st)[0], LANDMARKS[order], atol=1.0)
 
 
+# -- spatial gating (candidates) -----------------------------------------------------------------
+def _np_nis(pose, P, m, C, z, R):
+    """NIS of observation `z` against landmark `m` (covariance `C`) from `pose` with pose
+    covariance `P`, in plain numpy: ``S = H_f C H_f^T + R + H_v P H_v^T``."""
+    d = m - pose[:2]
+    q = d @ d
+    r = np.sqrt(q)
+    Hf = np.array([[d[0] / r, d[1] / r], [-d[1] / q, d[0] / q]])
+    Hv = np.hstack([-Hf, [[0.0], [-1.0]]])
+    S = Hf @ C @ Hf.T + R + Hv @ P @ Hv.T
+    nu = z - np.array([r, np.arctan2(d[1], d[0]) - pose[2]])
+    nu[1] = _wrap(nu[1])
+    return nu @ np.linalg.solve(S, nu), S, nu
+
+
+def test_could_match_never_rules_out_a_pair_inside_the_gate():
+    """`RangeBearing.could_match` may only rule out pairs whose NIS is above the gate: checked
+    against the numpy NIS on random maps and on pairs placed just inside the gate (NIS = 0.999
+    gate, in every direction), with wide and narrow landmark and pose covariances; and it does
+    rule out most of a spread-out map."""
+    rng = np.random.default_rng(3)
+    sensor, gate = js.RangeBearing(max_range=80.0), 25.0
+    R = np.diag([0.5**2, np.deg2rad(1.5) ** 2])
+    match = jax.jit(sensor.could_match, static_argnums=6)
+    kept = total = boundary = 0
+    for trial in range(60):
+        pose = np.array([*rng.uniform(-50, 50, 2), rng.uniform(-np.pi, np.pi)])
+        scale = rng.choice([1e-3, 0.1, 1.0])
+        A = rng.normal(size=(3, 3)) * scale
+        P = A @ A.T * (trial % 3 > 0)  # FastSLAM 1.0's zero pose covariance too
+        N, M = 40, 12
+        means = pose[:2] + rng.uniform(-70, 70, (N, 2))
+        means[0] = pose[:2] + rng.normal(size=2) * 0.5  # near the sensor
+        B = rng.normal(size=(N, 2, 2)) * rng.choice([0.01, 0.3, 3.0], (N, 1, 1))
+        covs = B @ np.swapaxes(B, 1, 2) + 1e-6 * np.eye(2)
+        # Observations: some just inside the gate of a landmark, the rest anywhere in range.
+        z = np.column_stack([rng.uniform(0.5, 80, M), rng.uniform(-np.pi, np.pi, M)])
+        targets = rng.choice(N, M // 2, replace=False)
+        for i, n in enumerate(targets):
+            _, S, _ = _np_nis(pose, P, means[n], covs[n], np.zeros(2), R)
+            u = rng.normal(size=2)
+            u *= np.sqrt(0.999 * gate) / np.sqrt(u @ np.linalg.solve(S, u))
+            d = means[n] - pose[:2]
+            zhat = np.array([np.hypot(*d), np.arctan2(d[1], d[0]) - pose[2]])
+            z[i] = zhat + u
+            z[i, 1] = _wrap(z[i, 1])
+            z[i, 0] = abs(z[i, 0])
+        near = np.asarray(match(pose, P, means, covs, z, R, gate))
+        for mi in range(M):
+            for n in range(N):
+                nis = _np_nis(pose, P, means[n], covs[n], z[mi], R)[0]
+                if nis < gate:
+                    assert near[mi, n], (trial, mi, n, nis)
+                    boundary += nis > 0.99 * gate
+        if scale < 0.01:  # a pose known to within centimetres and a few degrees
+            kept += near.sum()
+            total += near.size
+    assert boundary > 100  # the pairs at the gate's edge were reached
+    assert kept / total < 0.2, kept / total  # and most of the map is ruled out
+
+
+@pytest.mark.parametrize("version", [pytest.param(1, marks=pytest.mark.slow), 2])
+def test_candidate_gating_changes_nothing(scn, runs, version):
+    """With nearest neighbour, examining only the candidate slots (`candidates=K`) gives the
+    same run as examining every slot: K = 32 keeps the gated path in every
+    epoch (at most 8 landmarks), K = 1 falls back to every slot in most of them."""
+    meas = _run(runs, 2, 45)
+    noise = scn.noise()
+
+    def run(K):
+        f = FastSLAM.from_scenario(
+            scn, capacity=160, num_particles=16, version=version, candidates=K
+        )
+        assert f.candidates == K
+        return js.run_filter(f, noise, meas, key=jr.key(9), throw=False)
+
+    ref = run(None)
+    assert ref.result == js.RESULTS.successful
+    assert int(np.sum(np.asarray(ref.info.assoc) >= 0)) > 40  # re-observations happened
+    for K in (32, 1):
+        tr = run(K)
+        # Another program: XLA may fuse and vectorise the same arithmetic differently, so the
+        # floats agree to rounding; the decisions (associations, resampling, lineages, the map's
+        # slots) bit for bit.
+        for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(tr), strict=True):
+            a, b = np.asarray(a), np.asarray(b)
+            if np.issubdtype(a.dtype, np.floating):
+                np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-10)
+            else:
+                np.testing.assert_array_equal(b, a)
+
+
+def test_candidate_gating_under_a_named_batch(scn, runs):
+    """Under ``vmap`` with the runs axis named `RUN_AXIS` (as `js.montecarlo`'s), the
+    fallback to every slot is one decision for the batch: runs that would not need it in an
+    epoch get it anyway, and the results are those of each run alone."""
+    meas = jax.tree.map(lambda a: a[:3, :30], runs.measurements)
+    noise = scn.noise()
+
+    def batch(K):
+        f = FastSLAM.from_scenario(scn, capacity=160, num_particles=8, candidates=K)
+        one = lambda m, k: js.run_filter(f, noise, m, key=k, throw=False)  # noqa: E731
+        return eqx.filter_jit(jax.vmap(one, axis_name=js.RUN_AXIS))(meas, jr.split(jr.key(2), 3))
+
+    ref, got = batch(None), batch(2)
+    for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(got), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-10)
+        else:
+            np.testing.assert_array_equal(b, a)
+
+
+def test_candidates_default_and_scope(scn):
+    args = (js.Bicycle(), js.RangeBearing())
+    assert FastSLAM(*args, 256).candidates == 64  # "auto": 64 from 256 slots
+    assert FastSLAM(*args, 255).candidates is None  # a small map: every slot
+    assert FastSLAM(*args, 256, candidates=None).candidates is None
+    assert FastSLAM(*args, 10, candidates=10).candidates is None  # K >= N: nothing to skip
+    assert FastSLAM(*args, 500, association="known").candidates is None  # slot = id
+
+
 # -- argument checks -----------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "kwargs, match",
@@ -439,6 +561,11 @@ def test_nearest_neighbour_association_and_overflow(scn, runs):
         ({"resample": "optimal"}, "resample"),
         ({"capacity": 0}, "capacity"),
         ({"gate_accept": 30.0, "gate_new": 25.0}, "gate"),
+        ({"candidates": 0}, "candidates"),
+        ({"candidates": -3}, "candidates"),
+        ({"candidates": 2.5}, "candidates"),
+        ({"candidates": True}, "candidates"),
+        ({"candidates": "many"}, "candidates"),
     ],
 )
 def test_bad_arguments(scn, kwargs, match):

@@ -142,6 +142,13 @@ class AbstractAssociation(eqx.Module):
         footprint = sensor.footprint()
         return None if footprint is None else -jnp.log(footprint)  # may be traced
 
+    @property
+    def decisive_nis(self) -> float | None:
+        """The NIS above which a pairing cannot change this strategy's decision (a gated
+        strategy: its largest gate), so that a filter may skip the slots a coarse spatial test
+        puts beyond it (FastSLAM's ``candidates``); ``None`` (default): every slot can matter."""
+        return None
+
     def with_likelihood_gate(self, gate: float) -> AbstractAssociation:
         """This strategy with its gates at least `gate` (a gated strategy; others return
         themselves), for evaluating the likelihood (`jaxslam.tuning.innovation_nll`)."""
@@ -262,6 +269,12 @@ class _Gated(AbstractAssociation):
     def __check_init__(self):
         _check_gates(type(self).__name__, self.gate_accept, self.gate_new)
         _check_density(type(self).__name__, self.clutter_density)
+
+    @property
+    def decisive_nis(self) -> float:
+        """``max(gate_accept, gate_new)``: a slot above both gates is neither compatible nor
+        the smallest NIS that decides between `NEW` and `DISCARDED` (that test is strict)."""
+        return max(self.gate_accept, self.gate_new)
 
     def with_likelihood_gate(self, gate):
         return dataclasses.replace(

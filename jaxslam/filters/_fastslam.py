@@ -26,7 +26,7 @@ from ._association import (
     make_association,
     scenario_defaults,
 )
-from ._base import AbstractFilter
+from ._base import AbstractFilter, batch_max
 from ._proposal import (
     _LOG_2PI,
     PROPOSALS,
@@ -126,6 +126,7 @@ class FastSLAM(AbstractFilter):
     resample_threshold: float = eqx.field(static=True)
     resample_gradient: Literal["stop_gradient", "soft", "none"] = eqx.field(static=True)
     soft_alpha: float = eqx.field(static=True)
+    candidates: int | None = eqx.field(static=True)
 
     def __init__(
         self,
@@ -143,6 +144,7 @@ class FastSLAM(AbstractFilter):
         gate_new: float | None = None,
         resample_gradient: Literal["stop_gradient", "soft", "none"] = "stop_gradient",
         soft_alpha: float = 0.5,
+        candidates: int | Literal["auto"] | None = "auto",
     ):
         """**Arguments:**
 
@@ -180,6 +182,17 @@ class FastSLAM(AbstractFilter):
           for comparison).
         - `soft_alpha`: the mixing weight of soft resampling, in ``(0, 1]`` (1: plain
           resampling, no gradient through it).
+        - `candidates`: with a gated association (nearest neighbour), how many landmark slots
+          per particle a scan's association examines: those a coarse spatial test
+          (`RangeBearing.could_match`) cannot rule out, in slot order. In an epoch where more
+          than this many pass in some particle, every slot is examined. Either way the
+          decisions are those of examining every slot (the test only skips slots whose NIS is
+          certainly above both gates), so the estimates do not change; the cost per
+          particle-epoch then follows the landmarks near the observations, not the capacity.
+          ``"auto"`` (default): 64 where the capacity is at least 256, else every slot
+          (``None``). Under a ``jax.vmap`` over runs whose axis is named `RUN_AXIS` (as
+          `jaxslam.montecarlo`'s) the fallback is one decision for the batch; under an unnamed
+          one it is a select that computes both ways.
         """
         if isinstance(capacity, bool) or not _is_int(capacity) or capacity < 1:
             raise ValueError(f"FastSLAM: capacity must be a positive integer, got {capacity!r}")
@@ -232,6 +245,18 @@ class FastSLAM(AbstractFilter):
             raise ValueError(f"FastSLAM: soft_alpha must be in (0, 1], got {soft_alpha!r}")
         self.resample_gradient = resample_gradient
         self.soft_alpha = float(soft_alpha)
+        if isinstance(candidates, str) and candidates == "auto":
+            candidates = _AUTO_CANDIDATES if self.capacity >= 4 * _AUTO_CANDIDATES else None
+        if candidates is not None and (
+            isinstance(candidates, bool) or not _is_int(candidates) or candidates < 1
+        ):
+            raise ValueError(
+                "FastSLAM: candidates must be a positive integer, 'auto' or None, got "
+                f"{candidates!r}"
+            )
+        gated = candidates is not None and candidates < self.capacity
+        gated = gated and association.needs_compatibility and association.decisive_nis is not None
+        self.candidates = int(candidates) if gated else None
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, capacity: int | None = None, **kwargs) -> FastSLAM:
@@ -309,10 +334,26 @@ class FastSLAM(AbstractFilter):
         ids = meas.ids.astype(jnp.int32)
         k_prop, k_res = jr.split(key)
 
-        per_particle = jax.vmap(
-            self._particle_update, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None, None)
-        )
-        (poses, means, covs, active, slot_id, log_incr, nis, assoc, n_drop) = per_particle(
+        # 1. Associate each particle at its predicted pose: only the slots near the
+        # observations, or every slot in an epoch where some particle has too many near.
+        # (Only the (P, M) decisions leave the `cond`: the maps stay outside it.)
+        sa = (state.poses, state.pose_covs, state.means, state.covs, state.active)
+        associate = jax.vmap(self._associate, in_axes=(0,) * 5 + (None,) * 4 + (0,))
+        if self.candidates is None:
+            assoc, nis = associate(*sa, z, valid, ids, R, None)
+        else:
+            R_sg = jax.lax.stop_gradient(R)
+            near, count = jax.vmap(
+                lambda *a: self._candidate_slots(*a, R_sg), in_axes=(0,) * 5 + (None, None)
+            )(*sa, z, valid)
+            assoc, nis = jax.lax.cond(  # one decision for a batch of runs named RUN_AXIS
+                batch_max(jnp.max(count)) > self.candidates,
+                lambda: associate(*sa, z, valid, ids, R, None),
+                lambda: associate(*sa, z, valid, ids, R, near),
+            )
+        # 2.-3. Draw the poses, update and augment the maps.
+        per_particle = jax.vmap(self._particle_update, in_axes=(0,) * 8 + (None,) * 3)
+        (poses, means, covs, active, slot_id, log_incr, assoc, n_drop) = per_particle(
             jr.normal(k_prop, (P, 3), dtype),
             state.poses,
             state.pose_covs,
@@ -320,8 +361,8 @@ class FastSLAM(AbstractFilter):
             state.covs,
             state.active,
             state.slot_id,
+            assoc,
             z,
-            valid,
             ids,
             R,
         )
@@ -450,33 +491,46 @@ class FastSLAM(AbstractFilter):
         return RESULTS.where(state.bad_data, RESULTS.invalid_data, r)
 
     # -- per-particle kernels -----------------------------------------------------------------
-    def _particle_update(self, eps, pose, pose_cov, means, covs, active, slot_id, z, valid, ids, R):
-        """One particle's measurement update: associate, draw the pose (FastSLAM 2.0, from the
-        standard normal draw `eps`), reweight, update and augment the map. Returns the new
-        particle, its log incremental weight, its per-observation ``nis``/``assoc`` and its
-        number of dropped observations."""
+    def _associate(self, pose, pose_cov, means, covs, active, z, valid, ids, R, cand):
+        """One particle's association at its predicted pose, and the NIS of each pairing (0
+        where none; with known association 0 throughout: `update` computes the reported
+        particle's). `cand` ``(K,)``: the slots to examine (`_candidate_slots`; ``N`` pads),
+        or ``None``: every slot."""
         sensor = self.sensor
+        N = self.capacity
 
-        # 1. Associate at the particle's (predicted) pose.
         def predicted(m, C):
             Hv, Hf = sensor.jacobians(pose, m)
             S = self.proposal.innovation_covariance(Hf @ C @ Hf.T + R, Hv, pose_cov)
             return sensor(pose, m), symmetrize(S)
 
-        if self.association.needs_compatibility:
-            zhat, S = jax.vmap(predicted)(means, covs)
-            nis_all, nd_all = individual_compatibility(sensor, z, zhat, S)
-        else:  # (known: slot = id; only the M observed slots are needed, below)
-            nis_all = nd_all = None
-        assoc = self.association.associate(sensor, z, valid, ids, active, nis_all, nd_all)
+        if not self.association.needs_compatibility:  # (known: slot = id)
+            assoc = self.association.associate(sensor, z, valid, ids, active, None, None)
+            return assoc, jnp.zeros(z.shape[0], pose.dtype)
+        if cand is None:
+            seen_m, seen_C, seen = means, covs, active
+        else:  # the candidate slots only: a sub-map in slot order
+            c = jnp.minimum(cand, N - 1)
+            seen_m, seen_C, seen = means[c], covs[c], active[c] & (cand < N)
+        zhat, S = jax.vmap(predicted)(seen_m, seen_C)
+        nis_all, nd_all = individual_compatibility(sensor, z, zhat, S)
+        assoc = self.association.associate(sensor, z, valid, ids, seen, nis_all, nd_all)
+        upd = assoc >= 0
+        j = jnp.where(upd, assoc, 0)
+        nis = jnp.where(upd, jnp.take_along_axis(nis_all, j[:, None], axis=1)[:, 0], 0.0)
+        if cand is not None:  # sub-map positions -> slots
+            assoc = jnp.where(upd, jnp.minimum(cand[j], N - 1), assoc)
+        return assoc.astype(jnp.int32), nis
+
+    def _particle_update(self, eps, pose, pose_cov, means, covs, active, slot_id, assoc, z, ids, R):
+        """One particle's update given its association: draw the pose (FastSLAM 2.0, from the
+        standard normal draw `eps`), reweight, update and augment the map. Returns the new
+        particle, its log incremental weight, its reported associations and its number of
+        dropped observations."""
+        sensor = self.sensor
         n_bad_ids = jnp.sum(assoc == DROPPED).astype(jnp.int32)  # (known: ids beyond capacity)
         upd = assoc >= 0
         jsafe = jnp.where(upd, assoc, 0)
-        if nis_all is not None:
-            nis = jnp.take_along_axis(nis_all, jsafe[:, None], axis=1)[:, 0]
-        else:
-            nis = jnp.zeros(z.shape[0], pose.dtype)  # `update` computes the best particle's
-        nis = jnp.where(upd, nis, 0.0)
 
         # 2. Draw the pose.
         pose, log_ratio = self.proposal.sample(
@@ -494,10 +548,22 @@ class FastSLAM(AbstractFilter):
             active,
             slot_id,
             loglik + log_ratio,
-            nis,
             assoc,
             n_dropped + n_bad_ids,
         )
+
+    def _candidate_slots(self, pose, pose_cov, means, covs, active, z, valid, R):
+        """The ``K = candidates`` slots of one particle's map that some valid observation
+        could match (`RangeBearing.could_match` at the association's decisive NIS), in slot
+        order, padded with ``N``; and how many there are (more than ``K``: some are left
+        out, and the caller examines every slot)."""
+        sg = jax.lax.stop_gradient
+        gate = self.association.decisive_nis
+        near = self.sensor.could_match(sg(pose), sg(pose_cov), sg(means), sg(covs), sg(z), R, gate)
+        mask = jnp.any(near & valid[:, None], axis=0) & active  # (N,)
+        N = self.capacity
+        (cand,) = jnp.nonzero(mask, size=self.candidates, fill_value=N)
+        return cand.astype(jnp.int32), jnp.sum(mask, dtype=jnp.int32)
 
     def _known_nis(self, pose, pose_cov, means, covs, z, assoc, R):
         """``nu^T S^-1 nu`` of each re-observed landmark of one particle at its predicted pose
@@ -523,8 +589,9 @@ class FastSLAM(AbstractFilter):
 
         The ``M`` target slots are gathered once, updated in that small working set (a write
         goes to every observation with the same target, so repeated targets see each other's
-        updates in order) and written back once: the ``(N, ...)`` map is read and written once
-        per epoch, not once per observation."""
+        updates in order) and scattered back once: an epoch touches ``M`` rows of the
+        ``(N, ...)`` map, not all of it. New landmarks' initial estimates need no map and are
+        computed outside the sequential loop."""
         sensor = self.sensor
         N = self.capacity
         dtype = pose.dtype
@@ -536,12 +603,14 @@ class FastSLAM(AbstractFilter):
         writes = upd | do_new
         same = (t[:, None] == t[None, :]) & writes[None, :]  # (M, M): rows sharing a target
 
+        def initialised(zm):  # a new landmark from the inverse observation (no map needed)
+            _, Gz = sensor.inverse_jacobians(pose, zm)
+            return sensor.inverse(pose, zm), symmetrize(Gz @ R @ Gz.T)
+
         def one(carry, inp):
             rows_m, rows_C, ll = carry
-            zm, u, w, hit, k = inp
+            zm, m_new, C_new, u, w, hit, k = inp
             m_upd, C_upd, l = _landmark_update(sensor, pose, rows_m[k], rows_C[k], zm, R)
-            _, Gz = sensor.inverse_jacobians(pose, zm)
-            m_new, C_new = sensor.inverse(pose, zm), symmetrize(Gz @ R @ Gz.T)
             m_t = jnp.where(u, m_upd, m_new)
             C_t = jnp.where(u, C_upd, C_new)
             hit = hit & w
@@ -551,23 +620,30 @@ class FastSLAM(AbstractFilter):
 
         M = z.shape[0]
         carry = (means[t], covs[t], jnp.zeros((), dtype))
-        xs = (z, upd, writes, same, jnp.arange(M, dtype=jnp.int32))
+        m_new, C_new = jax.vmap(initialised)(z)
+        xs = (z, m_new, C_new, upd, writes, same, jnp.arange(M, dtype=jnp.int32))
         (rows_m, rows_C, ll), _ = jax.lax.scan(one, carry, xs)
-        # Write back once (a one-hot selection over the slots, no scatter): slot n takes the
-        # working-set row of an observation that wrote it (all such rows are equal).
-        hit = (t[:, None] == jnp.arange(N, dtype=jnp.int32)[None, :]) & writes[:, None]  # (M, N)
-        any_hit = jnp.any(hit, axis=0)
-        row = jnp.argmax(hit, axis=0)
-        means = jnp.where(any_hit[:, None], rows_m[row], means)
-        covs = jnp.where(any_hit[:, None, None], rows_C[row], covs)
-        created = (t[:, None] == jnp.arange(N, dtype=jnp.int32)[None, :]) & do_new[:, None]
-        any_new = jnp.any(created, axis=0)
-        active = active | any_new
-        last_new = M - 1 - jnp.argmax(created[::-1], axis=0)  # the last creator, as in order
-        slot_id = jnp.where(any_new, ids[last_new], slot_id)
+        # Write back once, M rows scattered into the (N, ...) map (in place where XLA can):
+        # each target from its last writer (all rows sharing a target are equal; the slot's id
+        # is its last creator's, as in order), so no two writes hit one slot.
+        later = jnp.arange(M)[None, :] > jnp.arange(M)[:, None]  # (M, M): m' after m
+        last_write = writes & ~jnp.any(same & later, axis=1)
+        created = (t[:, None] == t[None, :]) & do_new[None, :]
+        last_new = do_new & ~jnp.any(created & later, axis=1)
+        off = N + jnp.arange(M, dtype=jnp.int32)  # distinct out-of-bounds targets: dropped
+        tw = jnp.where(last_write, t, off)
+        tn = jnp.where(last_new, t, off)
+        means = means.at[tw].set(rows_m, mode="drop", unique_indices=True)
+        covs = covs.at[tw].set(rows_C, mode="drop", unique_indices=True)
+        active = active.at[tn].set(True, mode="drop", unique_indices=True)
+        slot_id = slot_id.at[tn].set(ids, mode="drop", unique_indices=True)
         n_drop = jnp.sum(new & ~do_new).astype(jnp.int32)
         out = jnp.where(new, jnp.where(do_new, NEW, DROPPED), assoc).astype(jnp.int32)
         return means, covs, active, slot_id, ll, out, n_drop
+
+
+_AUTO_CANDIDATES = 64
+"""``candidates="auto"``: this many, where the capacity is at least four times as many."""
 
 
 def _weighted_pose(poses, log_weights):

@@ -11,7 +11,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 from .._misc import wrap_if_needed
 
@@ -167,6 +167,23 @@ class AbstractObservationModel(eqx.Module):
         Default ``None``: no natural footprint; the association's `clutter_density` then says
         the density (tuning a gated association needs one or the other)."""
         return None
+
+    def could_match(
+        self,
+        pose: Float[Array, 3],
+        pose_cov: Float[Array, "3 3"],
+        landmarks: Float[Array, "N 2"],
+        landmark_covs: Float[Array, "N 2 2"],
+        z: Float[Array, "M o"],
+        R: Float[Array, "o o"],
+        gate: float,
+    ) -> Bool[Array, "M N"]:
+        """A coarse spatial test before the Mahalanobis one: false only where observation
+        ``z[m]`` certainly has an NIS above `gate` against landmark ``n``, with the innovation
+        covariance ``S = H_f C_n H_f^T + R + H_v P H_v^T`` (`pose_cov` ``P``; zero where the
+        pose is known). A filter computes the NIS only for the pairs that pass (FastSLAM's
+        ``candidates``). Default: every pair passes (no geometry to exploit)."""
+        return jnp.ones((z.shape[0], landmarks.shape[0]), bool)
 
     def jacobians(
         self, pose: Float[Array, 3], landmark: Float[Array, 2]

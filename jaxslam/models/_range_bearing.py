@@ -2,6 +2,7 @@ from __future__ import annotations
 
 from typing import ClassVar
 
+import jax
 import jax.numpy as jnp
 
 from .._misc import safe_atan2, safe_norm, wrap_angle
@@ -71,6 +72,32 @@ class RangeBearing(AbstractObservationModel):
         Hf = jnp.stack([jnp.stack([dx / r, dy / r]), jnp.stack([-dy / q, dx / q])])
         Hv = jnp.concatenate([-Hf, jnp.stack([zero, -one])[:, None]], axis=1)
         return Hv, Hf
+
+    def could_match(self, pose, pose_cov, landmarks, landmark_covs, z, R, gate):
+        """The chord bound: an observation at ``(r, b)`` and a landmark at ``(r_n, b_n)``
+        (polar about the sensor) lie at most ``|r - r_n| + r |b - b_n|`` apart, and an NIS
+        below `gate` needs ``(r - r_n)^2 < gate S_rr`` and ``(b - b_n)^2 < gate S_bb`` (a
+        quadratic form is at least each coordinate's square over its marginal variance). With
+        ``S_rr <= tr C_n + R_rr + tr P_xy`` and ``S_bb <= tr C_n / r_n^2 + R_bb +
+        tr P (1 + 1 / r_n^2)`` (the Jacobian rows' norms), a pair further apart than
+        ``sqrt(gate S_rr) + r sqrt(gate S_bb)`` cannot pass the gate. The bound is widened by
+        a relative 1e-4 against rounding; a landmark at the sensor always passes. The
+        ``(M, N)`` test runs on separate x and y arrays, so that it vectorises over the slots."""
+        lx, ly = landmarks[:, 0] - pose[0], landmarks[:, 1] - pose[1]  # (N,), about the pose
+        r2 = lx * lx + ly * ly
+        tr_c = landmark_covs[:, 0, 0] + landmark_covs[:, 1, 1]
+        tr_pxy = pose_cov[0, 0] + pose_cov[1, 1]
+        tr_p = tr_pxy + pose_cov[2, 2]
+        at_sensor = r2 <= jnp.finfo(r2.dtype).tiny
+        inv_r2 = 1.0 / jnp.where(at_sensor, 1.0, r2)
+        widen = (1.0 + 1e-4) ** 2 * gate
+        a = jnp.sqrt(widen * (tr_c + R[0, 0] + tr_pxy))
+        c = jnp.sqrt(widen * (tr_c * inv_r2 + R[1, 1] + tr_p * (1.0 + inv_r2)))
+        p = jax.vmap(self.inverse, in_axes=(None, 0))(pose, z)  # (M, 2): the observed points
+        px, py = p[:, 0:1] - pose[0], p[:, 1:2] - pose[1]  # (M, 1)
+        dx, dy = px - lx[None, :], py - ly[None, :]  # (M, N)
+        reach = a[None, :] + jnp.abs(z[:, 0:1]) * c[None, :]
+        return (dx * dx + dy * dy <= reach * reach) | at_sensor[None, :]
 
     def inverse(self, pose, z):
         a = pose[2] + z[1]
