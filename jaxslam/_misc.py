@@ -53,8 +53,10 @@ def default_float():
 
 # Cholesky factors and triangular solves of the small matrices filters meet every epoch (the
 # 2k x 2k innovation covariance of k observations). Up to `SMALL_MATRIX` rows they are
-# unrolled into elementwise arithmetic, which XLA fuses with its neighbours; larger ones are a
-# loop over the columns (rows) in plain jnp. Neither calls LAPACK: jaxlib 0.10's batched
+# unrolled into elementwise arithmetic, which XLA fuses with its neighbours; larger ones go by
+# blocks of that size, in matrix products (the Cholesky factor a block of columns per loop
+# iteration, a triangular solve as one product with the inverse, formed by halves). None calls
+# LAPACK: jaxlib 0.10's batched
 # LAPACK kernels (potrf, trsm) split a vmapped batch over XLA's intra-op thread pool and wait
 # for it from inside that pool, so two such calls that XLA runs side by side (as it does in a
 # vmapped gradient) can occupy every worker of a 2-core machine and wait for ever (seen: the
@@ -115,24 +117,71 @@ def _cholesky(A: Array) -> Array:
 
 
 def _cholesky_loop(A: Array) -> Array:
-    """`cholesky` one column per iteration: column ``j`` is ``A[:, j] - L L[j]^T`` (the columns
-    not yet computed are zero) divided by its diagonal entry's square root."""
+    """`cholesky` of a larger matrix, `SMALL_MATRIX` columns per iteration (a blocked
+    left-looking factor): the block's columns are ``A[:, J] - L L[J]^T`` (one matrix product;
+    the columns not yet computed are zero), its diagonal block is factored unrolled and the
+    rows below are solved against that factor, unrolled too. Only the lower triangle of ``A``
+    is read. A size that is not a multiple of the block is padded with the identity (which
+    factors to itself)."""
+    m, b = A.shape[-1], SMALL_MATRIX
+    mp = -(-m // b) * b
+    if mp > m:
+        A = _pad_identity(A, mp)
+    i = jnp.arange(mp)[:, None]
+
+    def block(j, L):
+        c = j * b
+        Lj = jax.lax.dynamic_slice_in_dim(L, c, b, axis=-2)  # (..., b, mp): rows J of L
+        S = jax.lax.dynamic_slice_in_dim(A, c, b, axis=-1) - L @ jnp.swapaxes(Lj, -1, -2)
+        D = _cholesky(jax.lax.dynamic_slice_in_dim(S, c, b, axis=-2))  # (..., b, b), unrolled
+        below = _solve_right_lower_t(D, S)  # S D^-T, kept for the rows below J
+        diag = jax.lax.dynamic_update_slice_in_dim(jnp.zeros_like(S), D, c, axis=-2)
+        cols = jnp.where(i >= c + b, below, diag)  # (only the lower triangle of A is read)
+        return jax.lax.dynamic_update_slice_in_dim(L, cols, c, axis=-1)
+
+    L = jax.lax.fori_loop(0, mp // b, block, jnp.zeros_like(A))
+    return L[..., :m, :m]
+
+
+def _pad_identity(A: Array, mp: int) -> Array:
+    """``blockdiag(A, I)`` of size ``mp`` (batch dimensions kept)."""
     m = A.shape[-1]
-    i = jnp.arange(m)
+    out = jnp.zeros(A.shape[:-2] + (mp, mp), A.dtype).at[..., :m, :m].set(A)
+    k = jnp.arange(m, mp)
+    return out.at[..., k, k].set(1.0)
 
-    def column(j, L):
-        s = jnp.take(A, j, axis=-1) - jnp.einsum("...ik,...k->...i", L, jnp.take(L, j, axis=-2))
-        d = jnp.sqrt(jnp.take(s, j, axis=-1))[..., None]
-        col = jnp.where(i > j, s / d, jnp.where(i == j, d, 0.0))
-        return jnp.where(i == j, col[..., :, None], L)
 
-    return jax.lax.fori_loop(0, m, column, jnp.zeros_like(A))
+def _inverse_lower(D: Array) -> Array:
+    """The inverse of small lower-triangular matrices ``D`` ``(..., b, b)``, row by row,
+    unrolled (elementwise over the batch)."""
+    b = D.shape[-1]
+    eye = jnp.eye(b, dtype=D.dtype)
+    rows = []
+    for i in range(b):
+        t = jnp.broadcast_to(eye[i], D.shape[:-1])
+        for k in range(i):
+            t = t - D[..., i, k, None] * rows[k]
+        rows.append(t / D[..., i, i, None])
+    return jnp.stack(rows, axis=-2)
+
+
+def _solve_right_lower_t(D: Array, S: Array) -> Array:
+    """``S D^-T`` for a small lower-triangular ``D`` ``(..., b, b)`` and ``S`` ``(..., r, b)``,
+    column by column, unrolled."""
+    b = D.shape[-1]
+    cols = []
+    for j in range(b):
+        t = S[..., :, j]
+        for k in range(j):
+            t = t - cols[k] * D[..., None, j, k]
+        cols.append(t / D[..., None, j, j])
+    return jnp.stack(cols, axis=-1)
 
 
 def solve_lower(L: Array, B: Array, *, transpose: bool = False, substitute=None) -> Array:
     """``L^-1 B`` (``L^-T B`` with `transpose`) for a lower-triangular ``L`` ``(m, m)`` and
     ``B`` ``(m,)`` or ``(m, r)``: forward (back) substitution, unrolled up to `SMALL_MATRIX`
-    rows, a loop over the rows for larger ``m`` (`substitute_lower`; `substitute`, a function
+    rows, by blocks for larger ``m`` (`substitute_lower`; `substitute`, a function
     ``(L, B, transpose)`` of the same values, replaces it where ``L`` has structure to use).
 
     A `jax.lax.custom_linear_solve`, so that derivatives are solves too: the tangent is
@@ -151,19 +200,50 @@ def solve_lower(L: Array, B: Array, *, transpose: bool = False, substitute=None)
     )
 
 
+def _substitute_blocked(L: Array, B: Array, transpose: bool) -> Array:
+    """`substitute_lower` for a larger ``L``: ``L^-1 B`` (``L^-T B`` with
+    `transpose`) as one matrix product with the inverse, formed by blocks (`_inverse_blocked`),
+    so the whole solve is a few matrix products and no loop: a substitution a row (or a
+    block) at a time is a chain of small kernels, slower on a CPU at the sizes of a scan's
+    joint update (docs/PERFORMANCE_HISTORY.md). Its derivatives are those of `solve_lower`
+    (solves)."""
+    m, b = L.shape[-1], SMALL_MATRIX
+    mp = -(-m // b) * b
+    L_inv = _inverse_blocked(_pad_identity(L, mp) if mp > m else L)[:m, :m]
+    return (L_inv.T if transpose else L_inv) @ B
+
+
+def _inverse_blocked(L: Array) -> Array:
+    """The inverse of a lower-triangular ``L`` ``(m, m)``, ``m`` a multiple of `SMALL_MATRIX`:
+    every diagonal block inverted at once (`_inverse_lower`, elementwise), then by halves,
+    ``[[A, 0], [C, D]]^-1 = [[A^-1, 0], [-D^-1 C A^-1, D^-1]]`` (a static recursion of
+    matrix products)."""
+    b = SMALL_MATRIX
+    nb = L.shape[-1] // b
+    k = jnp.arange(nb)[:, None, None] * b + jnp.arange(b)
+    leaves = _inverse_lower(L[jnp.swapaxes(k, -1, -2), k])  # (nb, b, b), at once
+
+    def inverse(lo, hi):  # of the diagonal block of blocks lo .. hi - 1
+        if hi - lo == 1:
+            return leaves[lo]
+        mid = (lo + hi) // 2
+        A_inv, D_inv = inverse(lo, mid), inverse(mid, hi)
+        C = L[..., mid * b : hi * b, lo * b : mid * b]
+        lower = -(D_inv @ (C @ A_inv))
+        zero = jnp.zeros(A_inv.shape[:-1] + (D_inv.shape[-1],), L.dtype)
+        top = jnp.concatenate([A_inv, zero], -1)
+        return jnp.concatenate([top, jnp.concatenate([lower, D_inv], -1)], -2)
+
+    return inverse(0, nb)
+
+
 def substitute_lower(L: Array, B: Array, transpose: bool = False) -> Array:
     """`solve_lower`'s substitution itself (its derivatives by plain autodiff)."""
     m = L.shape[-1]
+    if m > SMALL_MATRIX:
+        return _substitute_blocked(L, B, transpose)
     Lt = L.T if transpose else L  # the system's matrix, upper triangular if transposed
     order = range(m - 1, -1, -1) if transpose else range(m)
-    if m > SMALL_MATRIX:
-
-        def row(step, X):
-            i = m - 1 - step if transpose else step
-            t = B[i] - jnp.tensordot(Lt[i], X, axes=1)  # the rows not yet solved are zero
-            return X.at[i].set(t / Lt[i, i])
-
-        return jax.lax.fori_loop(0, m, row, jnp.zeros_like(B))
     rows = [None] * m
     for i in order:
         t = B[i]

@@ -19,7 +19,9 @@ def _spd(rng, m, batch=()):
     return A @ np.swapaxes(A, -1, -2) + m * np.eye(m)
 
 
-@pytest.mark.parametrize("m", [1, 2, 3, 4, 6, SMALL_MATRIX, SMALL_MATRIX + 2, 21])
+@pytest.mark.parametrize(
+    "m", [1, 2, 3, 4, 6, SMALL_MATRIX, SMALL_MATRIX + 2, 21, 3 * SMALL_MATRIX, 102]
+)
 def test_cholesky_and_solve_match_lapack(m):
     rng = np.random.default_rng(m)
     A = jnp.asarray(_spd(rng, m, (3,)))
