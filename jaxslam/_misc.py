@@ -53,10 +53,10 @@ def default_float():
 
 # Cholesky factors and triangular solves of the small matrices filters meet every epoch (the
 # 2k x 2k innovation covariance of k observations). Up to `SMALL_MATRIX` rows they are
-# unrolled into elementwise arithmetic, which XLA fuses with its neighbours; larger ones go by
-# blocks of that size, in matrix products (the Cholesky factor a block of columns per loop
-# iteration, a triangular solve as one product with the inverse, formed by halves). None calls
-# LAPACK: jaxlib 0.10's batched
+# unrolled into elementwise arithmetic, which XLA fuses with its neighbours; larger ones are a
+# loop over the columns (the Cholesky factor) or go by blocks of that size in matrix products
+# (the factor of a still larger matrix, a block of columns per iteration; a triangular solve,
+# one product with the inverse formed by halves). None calls LAPACK: jaxlib 0.10's batched
 # LAPACK kernels (potrf, trsm) split a vmapped batch over XLA's intra-op thread pool and wait
 # for it from inside that pool, so two such calls that XLA runs side by side (as it does in a
 # vmapped gradient) can occupy every worker of a 2-core machine and wait for ever (seen: the
@@ -64,6 +64,10 @@ def default_float():
 # ``ParallelBatchMap``; `tests/test_kernels.py` and `tests/test_xla.py` check that no LAPACK
 # call is left).
 SMALL_MATRIX = 8
+# Above this many rows the Cholesky factor goes by blocks of `SMALL_MATRIX` columns; up to it
+# one column per iteration is faster (on one core: 54 against 78 us at 34 rows, 200 against
+# 116 us at 64).
+_BLOCKED_CHOLESKY = 5 * SMALL_MATRIX
 
 
 def cholesky(A: Array) -> Array:
@@ -96,8 +100,10 @@ def _cholesky_tangent(primals, tangents):
 
 def _cholesky(A: Array) -> Array:
     m = A.shape[-1]
-    if m > SMALL_MATRIX:
+    if m > _BLOCKED_CHOLESKY:
         return _cholesky_loop(A)
+    if m > SMALL_MATRIX:
+        return _cholesky_columns(A)
     L = [[None] * m for _ in range(m)]
     for j in range(m):
         s = A[..., j, j]
@@ -114,6 +120,22 @@ def _cholesky(A: Array) -> Array:
         [jnp.stack([L[i][j] if j <= i else zero for j in range(m)], axis=-1) for i in range(m)],
         axis=-2,
     )
+
+
+def _cholesky_columns(A: Array) -> Array:
+    """`cholesky` one column per iteration: column ``j`` is ``A[:, j] - L L[j]^T`` (the columns
+    not yet computed are zero) divided by its diagonal entry's square root. Below
+    `_BLOCKED_CHOLESKY` rows it is faster than the blocked factor (fewer, smaller kernels)."""
+    m = A.shape[-1]
+    i = jnp.arange(m)
+
+    def column(j, L):
+        s = jnp.take(A, j, axis=-1) - jnp.einsum("...ik,...k->...i", L, jnp.take(L, j, axis=-2))
+        d = jnp.sqrt(jnp.take(s, j, axis=-1))[..., None]
+        col = jnp.where(i > j, s / d, jnp.where(i == j, d, 0.0))
+        return jnp.where(i == j, col[..., :, None], L)
+
+    return jax.lax.fori_loop(0, m, column, jnp.zeros_like(A))
 
 
 def _cholesky_loop(A: Array) -> Array:
@@ -207,10 +229,19 @@ def _substitute_blocked(L: Array, B: Array, transpose: bool) -> Array:
     block) at a time is a chain of small kernels, slower on a CPU at the sizes of a scan's
     joint update (docs/PERFORMANCE_HISTORY.md). Its derivatives are those of `solve_lower`
     (solves)."""
-    m, b = L.shape[-1], SMALL_MATRIX
-    mp = -(-m // b) * b
-    L_inv = _inverse_blocked(_pad_identity(L, mp) if mp > m else L)[:m, :m]
+    L_inv = inverse_lower(L)
     return (L_inv.T if transpose else L_inv) @ B
+
+
+def inverse_lower(L: Array) -> Array:
+    """The inverse of a lower-triangular ``L`` ``(m, m)`` (unrolled up to `SMALL_MATRIX`, by
+    blocks above: `_inverse_blocked`). Its leading ``(r, r)`` block is the inverse of ``L``'s
+    leading block."""
+    m, b = L.shape[-1], SMALL_MATRIX
+    if m <= b:
+        return _inverse_lower(L)
+    mp = -(-m // b) * b
+    return _inverse_blocked(_pad_identity(L, mp) if mp > m else L)[:m, :m]
 
 
 def _inverse_blocked(L: Array) -> Array:

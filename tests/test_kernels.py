@@ -20,7 +20,7 @@ def _spd(rng, m, batch=()):
 
 
 @pytest.mark.parametrize(
-    "m", [1, 2, 3, 4, 6, SMALL_MATRIX, SMALL_MATRIX + 2, 21, 3 * SMALL_MATRIX, 102]
+    "m", [1, 2, 3, 4, 6, SMALL_MATRIX, SMALL_MATRIX + 2, 21, 3 * SMALL_MATRIX, 48, 102]
 )
 def test_cholesky_and_solve_match_lapack(m):
     rng = np.random.default_rng(m)
@@ -41,7 +41,7 @@ def test_cholesky_and_solve_match_lapack(m):
     np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
 
 
-@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3])
+@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3, 6 * SMALL_MATRIX + 3])
 def test_cholesky_gradient_matches_lapack(m):
     rng = np.random.default_rng(0)
     A = jnp.asarray(_spd(rng, m))
@@ -91,7 +91,7 @@ def test_solve_derivatives_match_lapack(m, transpose):
     np.testing.assert_allclose(got, ref, rtol=1e-10)
 
 
-@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3])
+@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3, 6 * SMALL_MATRIX + 3])
 def test_cholesky_derivatives_read_the_lower_triangle(m):
     """`cholesky`'s closed-form derivative: forward mode equals LAPACK's in a symmetric
     direction, and what it reads is the lower triangle: a tangent above the diagonal is

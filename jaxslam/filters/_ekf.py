@@ -16,7 +16,7 @@ import jax.scipy.linalg as jsl
 from jaxtyping import Array, Bool, Float, Int
 
 from .. import _names
-from .._misc import cholesky, solve_lower, substitute_lower, symmetrize, wrap_angle
+from .._misc import cholesky, inverse_lower, solve_lower, symmetrize, wrap_angle
 from .._solution import RESULTS
 from ..models import AbstractMotionModel, RangeBearing
 from ..models._base import rigid_jacobian
@@ -116,9 +116,14 @@ def _solve_leading(L, B, upd):
     branch = batch_max(jnp.searchsorted(jnp.asarray(sizes), need))  # one for a named batch
 
     def substitute(L, B, transpose):
+        # One inverse for every branch (the leading block of L^-1 is L_u^-1), formed outside
+        # the switch: each branch is a product.
+        L_inv = inverse_lower(L)
+        L_inv = L_inv.T if transpose else L_inv
+
         def leading(b):
             def solve(B):  # L = blockdiag(L_u, I): the rows past the updated ones are B's
-                X = substitute_lower(L[: 2 * b, : 2 * b], B[: 2 * b], transpose)
+                X = L_inv[: 2 * b, : 2 * b] @ B[: 2 * b]
                 return jnp.concatenate([X, B[2 * b :]])
 
             return solve
