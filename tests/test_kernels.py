@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxslam._misc import SMALL_MATRIX, _cholesky, cholesky, solve_lower, symmetrize
-from jaxslam.filters._symcov import PLAIN, REVERSE, plain_downdate
+from jaxslam.filters._symcov import GEMM_ROWS, PLAIN, REVERSE, plain_downdate
 
 
 def _spd(rng, m, batch=()):
@@ -135,10 +135,11 @@ def test_not_positive_definite_is_nan_like_lapack():
     assert bool(jnp.any(jnp.isnan(jnp.linalg.cholesky(A))))
 
 
-def test_downdate_vjp_matches_autodiff():
+@pytest.mark.parametrize("rows", [4, GEMM_ROWS + 12])  # fused passes; a matrix product
+def test_downdate_vjp_matches_autodiff(rows):
     rng = np.random.default_rng(1)
     P = jnp.asarray(_spd(rng, 9))
-    W = jnp.asarray(rng.normal(size=(4, 9)))  # the gain's rows
+    W = jnp.asarray(rng.normal(size=(rows, 9)))  # the gain's rows
     G = jnp.asarray(rng.normal(size=(9, 9)))  # a non-symmetric cotangent
 
     def plain(P, W):
@@ -150,7 +151,7 @@ def test_downdate_vjp_matches_autodiff():
     np.testing.assert_array_equal(out, out.T)  # exactly symmetric
     for a, b in zip(vjp(G), ref_vjp(G)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
-    dP, dW = jnp.asarray(_spd(rng, 9)), jnp.asarray(rng.normal(size=(4, 9)))  # forward mode too
+    dP, dW = jnp.asarray(_spd(rng, 9)), jnp.asarray(rng.normal(size=(rows, 9)))  # forward too
     _, t = jax.jvp(plain_downdate, (P, W), (dP, dW))
     _, t_ref = jax.jvp(plain, (P, W), (dP, dW))
     np.testing.assert_allclose(t, t_ref, rtol=1e-12, atol=1e-12)

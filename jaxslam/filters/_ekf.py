@@ -44,6 +44,10 @@ _LOG_2PI = math.log(2 * math.pi)
 # The covariance downdate P - W W^T goes in blocks of this many observations (2x as many
 # columns of W), each a sum of outer products that XLA fuses into one elementwise pass over P.
 _DOWNDATE_BLOCK = 4
+# Above this many observation slots it is one matrix product and one pass (`outer_products`):
+# a scan of many observations (50 a step: 5 % more steps/s, experiments/bench_dense.py),
+# where skipping the blocks of padding matters less than the passes saved.
+_GEMM_DOWNDATE = 32
 
 
 def _recomputed(f):
@@ -70,7 +74,8 @@ def _matmul3(a, b):
 def _downdate(P, Wt, upd, kernel):
     """``P - Wt^T Wt`` (`kernel`, a `CovarianceOps.downdate`) for the whitened gain
     ``Wt = L^-1 H P`` ``(2k, n)`` of ``k`` observation slots, updated slots first (``upd``
-    sorted, the others' rows zero). Up to `_DOWNDATE_BLOCK` slots it is one pass; above, each
+    sorted, the others' rows zero). Up to `_DOWNDATE_BLOCK` slots it is one pass, above
+    `_GEMM_DOWNDATE` one matrix product and one pass; in between, each
     block of slots is applied only if it holds an updated one (``lax.cond``, decided for the
     whole batch when the runs axis is named `RUN_AXIS`: a long log whose scans hold a few
     observations in many padded slots pays for the observations it has, not for the
@@ -82,7 +87,7 @@ def _downdate(P, Wt, upd, kernel):
     recompute it for every entry (markedly slower under ``vmap``)."""
     Wt = jax.lax.optimization_barrier(Wt)
     k = upd.shape[0]
-    if k <= _DOWNDATE_BLOCK:
+    if k <= _DOWNDATE_BLOCK or k > _GEMM_DOWNDATE:  # one pass (above: a matrix product)
         return kernel(P, Wt)
     B = _DOWNDATE_BLOCK
     for start in range(0, k, B):

@@ -214,11 +214,20 @@ def set_rows(P, r, rows):
 
 
 # -- the low-rank update ----------------------------------------------------------------------
+GEMM_ROWS = 8
+"""Above this many rows of ``Wt``, `outer_products` is a matrix product."""
+
+
 def outer_products(P, Wt):
     """``P - Wt^T Wt`` for ``Wt`` ``(r, n)`` as a sum of outer products of its rows: one fused
     pass, exactly symmetric (the products ``w_i w_j`` and ``w_j w_i`` are the same number).
     The rows are contiguous, so the pass vectorises along them (with the gain as columns
-    ``(n, r)`` it is slower on one CPU core)."""
+    ``(n, r)`` it is slower on one CPU core). Above `GEMM_ROWS` rows it is one matrix product
+    ``G = Wt^T Wt`` and one pass ``P - (G + G^T) / 2`` (exactly symmetric too): a fused pass
+    of that many products per entry is slower than the product."""
+    if Wt.shape[0] > GEMM_ROWS:
+        G = Wt.T @ Wt
+        return P - 0.5 * (G + G.T)
     for c in range(Wt.shape[0]):
         P = P - Wt[c][:, None] * Wt[c][None, :]
     return P
