@@ -173,7 +173,7 @@ def _pad_identity(A: Array, mp: int) -> Array:
     return out.at[..., k, k].set(1.0)
 
 
-def _inverse_lower(D: Array) -> Array:
+def _inverse_small(D: Array) -> Array:
     """The inverse of small lower-triangular matrices ``D`` ``(..., b, b)``, row by row,
     unrolled (elementwise over the batch)."""
     b = D.shape[-1]
@@ -239,20 +239,20 @@ def inverse_lower(L: Array) -> Array:
     leading block."""
     m, b = L.shape[-1], SMALL_MATRIX
     if m <= b:
-        return _inverse_lower(L)
+        return _inverse_small(L)
     mp = -(-m // b) * b
     return _inverse_blocked(_pad_identity(L, mp) if mp > m else L)[:m, :m]
 
 
 def _inverse_blocked(L: Array) -> Array:
     """The inverse of a lower-triangular ``L`` ``(m, m)``, ``m`` a multiple of `SMALL_MATRIX`:
-    every diagonal block inverted at once (`_inverse_lower`, elementwise), then by halves,
+    every diagonal block inverted at once (`_inverse_small`, elementwise), then by halves,
     ``[[A, 0], [C, D]]^-1 = [[A^-1, 0], [-D^-1 C A^-1, D^-1]]`` (a static recursion of
     matrix products)."""
     b = SMALL_MATRIX
     nb = L.shape[-1] // b
     k = jnp.arange(nb)[:, None, None] * b + jnp.arange(b)
-    leaves = _inverse_lower(L[jnp.swapaxes(k, -1, -2), k])  # (nb, b, b), at once
+    leaves = _inverse_small(L[jnp.swapaxes(k, -1, -2), k])  # (nb, b, b), at once
 
     def inverse(lo, hi):  # of the diagonal block of blocks lo .. hi - 1
         if hi - lo == 1:

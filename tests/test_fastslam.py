@@ -503,15 +503,7 @@ def test_candidate_gating_changes_nothing(scn, runs, version):
     assert int(np.sum(np.asarray(ref.info.assoc) >= 0)) > 40  # re-observations happened
     for K in (32, 1):
         tr = run(K)
-        # Another program: XLA may fuse and vectorise the same arithmetic differently, so the
-        # floats agree to rounding; the decisions (associations, resampling, lineages, the map's
-        # slots) bit for bit.
-        for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(tr), strict=True):
-            a, b = np.asarray(a), np.asarray(b)
-            if np.issubdtype(a.dtype, np.floating):
-                np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-10)
-            else:
-                np.testing.assert_array_equal(b, a)
+        _assert_same_run(ref, tr)
 
 
 def test_candidate_gating_under_a_named_batch(scn, runs):
@@ -526,7 +518,13 @@ def test_candidate_gating_under_a_named_batch(scn, runs):
         one = lambda m, k: js.run_filter(f, noise, m, key=k, throw=False)  # noqa: E731
         return eqx.filter_jit(jax.vmap(one, axis_name=js.RUN_AXIS))(meas, jr.split(jr.key(2), 3))
 
-    ref, got = batch(None), batch(2)
+    _assert_same_run(batch(None), batch(2))
+
+
+def _assert_same_run(ref, got):
+    """Two traces of one run from different programs: XLA may fuse and vectorise the same
+    arithmetic differently, so the floats agree to rounding; the decisions (associations,
+    resampling, lineages, the map's slots) bit for bit."""
     for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(got), strict=True):
         a, b = np.asarray(a), np.asarray(b)
         if np.issubdtype(a.dtype, np.floating):

@@ -342,10 +342,9 @@ class FastSLAM(AbstractFilter):
         if self.candidates is None:
             assoc, nis = associate(*sa, z, valid, ids, R, None)
         else:
-            R_sg = jax.lax.stop_gradient(R)
-            near, count = jax.vmap(
-                lambda *a: self._candidate_slots(*a, R_sg), in_axes=(0,) * 5 + (None, None)
-            )(*sa, z, valid)
+            near, count = jax.vmap(self._candidate_slots, in_axes=(0,) * 5 + (None,) * 3)(
+                *sa, z, valid, R
+            )
             assoc, nis = jax.lax.cond(  # one decision for a batch of runs named RUN_AXIS
                 batch_max(jnp.max(count)) > self.candidates,
                 lambda: associate(*sa, z, valid, ids, R, None),
@@ -559,7 +558,9 @@ class FastSLAM(AbstractFilter):
         out, and the caller examines every slot)."""
         sg = jax.lax.stop_gradient
         gate = self.association.decisive_nis
-        near = self.sensor.could_match(sg(pose), sg(pose_cov), sg(means), sg(covs), sg(z), R, gate)
+        near = self.sensor.could_match(
+            sg(pose), sg(pose_cov), sg(means), sg(covs), sg(z), sg(R), gate
+        )
         mask = jnp.any(near & valid[:, None], axis=0) & active  # (N,)
         N = self.capacity
         (cand,) = jnp.nonzero(mask, size=self.candidates, fill_value=N)
