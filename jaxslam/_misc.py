@@ -142,7 +142,8 @@ def _cholesky_loop(A: Array) -> Array:
     """`cholesky` of a larger matrix, `SMALL_MATRIX` columns per iteration (a blocked
     left-looking factor): the block's columns are ``A[:, J] - L L[J]^T`` (one matrix product;
     the columns not yet computed are zero), its diagonal block is factored unrolled and the
-    rows below are solved against that factor, unrolled too. Only the lower triangle of ``A``
+    rows below times that factor's inverse transposed (unrolled, `_inverse_small`) give the
+    rest of the block's columns. Only the lower triangle of ``A``
     is read. A size that is not a multiple of the block is padded with the identity (which
     factors to itself)."""
     m, b = A.shape[-1], SMALL_MATRIX
@@ -156,7 +157,7 @@ def _cholesky_loop(A: Array) -> Array:
         Lj = jax.lax.dynamic_slice_in_dim(L, c, b, axis=-2)  # (..., b, mp): rows J of L
         S = jax.lax.dynamic_slice_in_dim(A, c, b, axis=-1) - L @ jnp.swapaxes(Lj, -1, -2)
         D = _cholesky(jax.lax.dynamic_slice_in_dim(S, c, b, axis=-2))  # (..., b, b), unrolled
-        below = _solve_right_lower_t(D, S)  # S D^-T, kept for the rows below J
+        below = S @ jnp.swapaxes(_inverse_small(D), -1, -2)  # S D^-T, kept for the rows below J
         diag = jax.lax.dynamic_update_slice_in_dim(jnp.zeros_like(S), D, c, axis=-2)
         cols = jnp.where(i >= c + b, below, diag)  # (only the lower triangle of A is read)
         return jax.lax.dynamic_update_slice_in_dim(L, cols, c, axis=-1)
@@ -185,19 +186,6 @@ def _inverse_small(D: Array) -> Array:
             t = t - D[..., i, k, None] * rows[k]
         rows.append(t / D[..., i, i, None])
     return jnp.stack(rows, axis=-2)
-
-
-def _solve_right_lower_t(D: Array, S: Array) -> Array:
-    """``S D^-T`` for a small lower-triangular ``D`` ``(..., b, b)`` and ``S`` ``(..., r, b)``,
-    column by column, unrolled."""
-    b = D.shape[-1]
-    cols = []
-    for j in range(b):
-        t = S[..., :, j]
-        for k in range(j):
-            t = t - cols[k] * D[..., None, j, k]
-        cols.append(t / D[..., None, j, j])
-    return jnp.stack(cols, axis=-1)
 
 
 def solve_lower(L: Array, B: Array, *, transpose: bool = False, substitute=None) -> Array:
