@@ -483,7 +483,8 @@ def test_could_match_never_rules_out_a_pair_inside_the_gate():
     assert kept / total < 0.2, kept / total  # and most of the map is ruled out
 
 
-@pytest.mark.parametrize("version", [pytest.param(1, marks=pytest.mark.slow), 2])
+@pytest.mark.slow  # three compiles; the named-batch test below covers both paths by default
+@pytest.mark.parametrize("version", [1, 2])
 def test_candidate_gating_changes_nothing(scn, runs, version):
     """With nearest neighbour, examining only the candidate slots (`candidates=K`) gives the
     same run as examining every slot: K = 32 keeps the gated path in every
@@ -509,7 +510,8 @@ def test_candidate_gating_changes_nothing(scn, runs, version):
 def test_candidate_gating_under_a_named_batch(scn, runs):
     """Under ``vmap`` with the runs axis named `RUN_AXIS` (as `js.montecarlo`'s), the
     fallback to every slot is one decision for the batch: runs that would not need it in an
-    epoch get it anyway, and the results are those of each run alone."""
+    epoch get it anyway, and the results are those of each run alone. With 2 candidates both
+    paths run: 5 of the 30 epochs are gated, the others fall back."""
     meas = jax.tree.map(lambda a: a[:3, :30], runs.measurements)
     noise = scn.noise()
 
