@@ -14,13 +14,19 @@ from jaxslam._misc import SMALL_MATRIX, _cholesky, cholesky, solve_lower, symmet
 from jaxslam.filters._symcov import GEMM_ROWS, PLAIN, REVERSE, plain_downdate
 
 
+def _slow(m):
+    """A size whose blocked kernels take seconds to compile: the slow tier."""
+    return pytest.param(m, marks=pytest.mark.slow)
+
+
 def _spd(rng, m, batch=()):
     A = rng.normal(size=batch + (m, m))
     return A @ np.swapaxes(A, -1, -2) + m * np.eye(m)
 
 
 @pytest.mark.parametrize(
-    "m", [1, 2, 3, 4, 6, SMALL_MATRIX, SMALL_MATRIX + 2, 21, 3 * SMALL_MATRIX, 48, 102]
+    "m",
+    [1, 2, 3, 4, 6, SMALL_MATRIX, SMALL_MATRIX + 2, 21, 3 * SMALL_MATRIX, 48, _slow(102)],
 )
 def test_cholesky_and_solve_match_lapack(m):
     rng = np.random.default_rng(m)
@@ -41,7 +47,7 @@ def test_cholesky_and_solve_match_lapack(m):
     np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-12)
 
 
-@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3, 6 * SMALL_MATRIX + 3])
+@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3, _slow(6 * SMALL_MATRIX + 3)])
 def test_cholesky_gradient_matches_lapack(m):
     rng = np.random.default_rng(0)
     A = jnp.asarray(_spd(rng, m))
@@ -91,7 +97,7 @@ def test_solve_derivatives_match_lapack(m, transpose):
     np.testing.assert_allclose(got, ref, rtol=1e-10)
 
 
-@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3, 6 * SMALL_MATRIX + 3])
+@pytest.mark.parametrize("m", [4, SMALL_MATRIX + 3, _slow(6 * SMALL_MATRIX + 3)])
 def test_cholesky_derivatives_read_the_lower_triangle(m):
     """`cholesky`'s closed-form derivative: forward mode equals LAPACK's in a symmetric
     direction, and what it reads is the lower triangle: a tangent above the diagonal is
